@@ -1,0 +1,76 @@
+"""Argument helpers shared by the subcommands (bus, output folder, driver parameters, JSON printing)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..config import SdhlConfig, load_driver_params
+from ..errors import ConfigError
+
+DEFAULT_BUILD_DIR = Path("build") / "solvers"
+
+
+def add_build_dir(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--build-dir", type=Path, default=DEFAULT_BUILD_DIR,
+                        help=f"where generated solvers live (default: {DEFAULT_BUILD_DIR})")
+
+
+def add_driver_params(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--driver-params", type=Path, default=None,
+                        help="params.json from `sdhl calibrate` (its 'driver' object replaces the paper's Table 2)")
+
+
+def add_json(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def add_bus(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--bus", choices=("virtual", "socketcan"), default="virtual",
+                        help="python-can interface (default: virtual, in-process)")
+    parser.add_argument("--channel", default=None, help="bus channel (default: a fresh virtual channel, or vcan0)")
+
+
+def config_from_args(args: argparse.Namespace, controller: str | None = None) -> SdhlConfig:
+    config = SdhlConfig(controller=controller or getattr(args, "controller", None) or "sdhl")
+    nodes = getattr(args, "nodes_single", None)
+    if nodes is not None:
+        config = config.with_nodes(nodes)
+    if getattr(args, "driver_params", None) is not None:
+        config = load_driver_params(args.driver_params, config)
+    return config
+
+
+def writable_dir(path: Path, field: str = "--out") -> Path:
+    """Create ``path`` and check it can be written, else a one-line ConfigError."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(field, f"cannot create {path}: {exc.strerror or exc}") from None
+    if not os.access(path, os.W_OK):
+        raise ConfigError(field, f"{path} is not writable")
+    return path
+
+
+def _finite(obj: Any) -> Any:
+    """JSON has no NaN/inf: write them as null so every consumer can parse the output."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def dumps(obj: Any, indent: int | None = 2) -> str:
+    return json.dumps(_finite(obj), indent=indent, allow_nan=False)
+
+
+def print_json(obj: Any) -> None:
+    sys.stdout.write(dumps(obj) + "\n")

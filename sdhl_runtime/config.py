@@ -1,0 +1,252 @@
+"""The single source of the controller's parameters (paper defaults) and of the distance convention.
+
+Everything that depends on a number of the paper reads it from here: ``codegen`` bakes the values into the
+generated C, the runtime checks the compiled library against :func:`spec_hash`, and the simulator uses the
+same vehicle length and desired gaps.
+
+Paper: Hu, Wang, Zhang, Wang, Liu, Cao, "Safety-Aware Human-Lead Vehicle Platooning by Proactively Reacting to
+Uncertain Human Behaving" (sections 3.2-3.5, Table 2). The paper leaves three values open; our choices:
+
+* ``tau_a = 0.4 s`` -- first-order actuator lag. Passenger-car longitudinal lags identified in the platooning
+  literature lie between 0.2 and 0.6 s; 0.4 s keeps the Euler-discretised lag pole (1 - dt/tau_a = 0.75) well
+  inside the unit circle at dt = 0.1 s.
+* ``intervals = 7`` -- the leader-acceleration range [a_min, a_max] = [-5, 3] m/s^2 is cut into 7 intervals of
+  8/7 m/s^2. With 8 intervals (1 m/s^2, edges on the integers) the equilibrium mean 0 sits on an edge, splits
+  the mass evenly and the best-first tree grows wide and shallow; with 7 the mean lies inside the interval
+  [-0.43, 0.71], which holds about 80 % of the mass at 17 m/s, so 50 nodes reach the full 1 s horizon.
+  It is a design parameter: ``sdhl evaluate`` and ``sdhl profile`` report the tree depth.
+* ``vehicle_length = 4.5 m`` -- a mid-size passenger car.
+
+Distance convention (DESIGN.md): ``h_P`` is the ego's radar gap (bumper to bumper) to its predecessor, desired
+``desired_gap``; ``h_L`` is the gap from the ego's front bumper to the leader's rear bumper, i.e. the sum of the
+gaps and vehicle lengths in between, desired ``k * desired_gap + (k - 1) * vehicle_length`` for follower ``k``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+from .errors import ConfigError
+
+GENERATOR_VERSION = "1.0.0"
+
+
+def _check_finite(name: str, value: Any) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(name, f"must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ConfigError(name, f"must be finite, got {value!r}")
+    return value
+
+
+def _check_positive(name: str, value: Any) -> float:
+    value = _check_finite(name, value)
+    if value <= 0.0:
+        raise ConfigError(name, f"must be > 0, got {value!r}")
+    return value
+
+
+def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(name, f"must be an integer, got {value!r}")
+    if not lo <= value <= hi:
+        raise ConfigError(name, f"must be in [{lo}, {hi}], got {value}")
+    return value
+
+
+@dataclass(frozen=True)
+class DriverModel:
+    """Stochastic optimal-velocity model of the human leader (eq. 11-14, Table 2)."""
+
+    v0: float = 19.65  # m/s, free-flow speed scale of the optimal-velocity function
+    beta: float = 1.92  # 1/s, sensitivity
+    s_c: float = 5.38  # m, gap scale
+    alpha: float = 2.66  # -, shape
+    sigma0: float = 0.30  # sqrt(m)/s, noise intensity: a = ... + sigma0 * sqrt(v) * dW
+    intervals: int = 7  # m in eq. 13: number of acceleration intervals per branching
+
+    def __post_init__(self) -> None:
+        _check_positive("driver.v0", self.v0)
+        _check_positive("driver.beta", self.beta)
+        _check_positive("driver.s_c", self.s_c)
+        _check_finite("driver.alpha", self.alpha)
+        sigma0 = _check_finite("driver.sigma0", self.sigma0)
+        if sigma0 < 0:
+            raise ConfigError("driver.sigma0", f"must be >= 0, got {sigma0}")
+        _check_int("driver.intervals", self.intervals, 1, 64)
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Cost weights of eq. 16."""
+
+    Q: tuple[float, float, float, float, float] = (15.0, 10.0, 15.0, 10.0, 1.0)
+    R: float = 2.0
+    e: float = 2.0  # m, hinge threshold on the predecessor gap error x(3)
+    M: float = 1000.0  # hinge (CVaR-style) weight
+
+    def __post_init__(self) -> None:
+        if len(self.Q) != 5:
+            raise ConfigError("weights.Q", f"must have 5 entries, got {len(self.Q)}")
+        for i, q in enumerate(self.Q):
+            if _check_finite(f"weights.Q[{i}]", q) < 0:
+                raise ConfigError(f"weights.Q[{i}]", f"must be >= 0, got {q}")
+        _check_positive("weights.R", self.R)
+        _check_finite("weights.e", self.e)
+        if _check_finite("weights.M", self.M) < 0:
+            raise ConfigError("weights.M", f"must be >= 0, got {self.M}")
+
+
+@dataclass(frozen=True)
+class TreeSpec:
+    """Scenario-tree size (section 3.4)."""
+
+    horizon: int = 10  # N, steps
+    n_max: int = 50  # nodes including the root
+
+    def __post_init__(self) -> None:
+        _check_int("tree.horizon", self.horizon, 1, 40)
+        _check_int("tree.n_max", self.n_max, 2, 5000)
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """Vehicle and actuator parameters shared by the controller and the simulator."""
+
+    dt: float = 0.1  # s, control step
+    tau_a: float = 0.4  # s, first-order actuator lag (not in the paper; see module docstring)
+    a_min: float = -5.0  # m/s^2, command bounds
+    a_max: float = 3.0
+    desired_gap: float = 15.0  # m, bumper-to-bumper gap to the predecessor
+    vehicle_length: float = 4.5  # m (not in the paper)
+
+    def __post_init__(self) -> None:
+        _check_positive("vehicle.dt", self.dt)
+        _check_positive("vehicle.tau_a", self.tau_a)
+        a_min = _check_finite("vehicle.a_min", self.a_min)
+        a_max = _check_finite("vehicle.a_max", self.a_max)
+        if not a_min < 0.0 < a_max:
+            raise ConfigError("vehicle.a_min", f"need a_min < 0 < a_max, got [{a_min}, {a_max}]")
+        _check_positive("vehicle.desired_gap", self.desired_gap)
+        _check_positive("vehicle.vehicle_length", self.vehicle_length)
+
+    def desired_leader_gap(self, follower_index: int) -> float:
+        """h_L* of follower k: k gaps plus the k-1 vehicles in between."""
+        return follower_index * self.desired_gap + (follower_index - 1) * self.vehicle_length
+
+
+CONTROLLERS = ("sdhl", "baseline")
+
+
+@dataclass(frozen=True)
+class SdhlConfig:
+    """Everything the generated solver depends on. ``controller`` selects the tree SMPC or the baseline."""
+
+    controller: str = "sdhl"
+    driver: DriverModel = field(default_factory=DriverModel)
+    weights: Weights = field(default_factory=Weights)
+    tree: TreeSpec = field(default_factory=TreeSpec)
+    vehicle: Vehicle = field(default_factory=Vehicle)
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ConfigError("controller", f"must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
+
+    # The baseline HL-CACC has one deterministic branch: N + 1 nodes, no hinge.
+    @property
+    def n_nodes(self) -> int:
+        return self.tree.horizon + 1 if self.controller == "baseline" else self.tree.n_max
+
+    @property
+    def hinge_weight(self) -> float:
+        return 0.0 if self.controller == "baseline" else self.weights.M
+
+    @property
+    def solver_name(self) -> str:
+        """Symbol prefix and directory name of the generated solver; unique per (controller, size)."""
+        return f"{self.controller}_n{self.n_nodes}"
+
+    def with_(self, **changes: Any) -> "SdhlConfig":
+        return dataclasses.replace(self, **changes)
+
+    def with_nodes(self, n_max: int) -> "SdhlConfig":
+        return dataclasses.replace(self, tree=dataclasses.replace(self.tree, n_max=n_max))
+
+    def with_controller(self, controller: str) -> "SdhlConfig":
+        return dataclasses.replace(self, controller=controller)
+
+    def with_driver(self, **driver: float) -> "SdhlConfig":
+        return dataclasses.replace(self, driver=dataclasses.replace(self.driver, **driver))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def params_json(self) -> dict[str, Any]:
+        """The ``params`` object of ``sdhl solve`` (DESIGN.md, CLI contract)."""
+        v, w, d = self.vehicle, self.weights, self.driver
+        return {
+            "controller": self.controller,
+            "dt": v.dt,
+            "horizon": self.tree.horizon,
+            "n_max": self.n_nodes,
+            "tau_a": v.tau_a,
+            "Q": list(w.Q),
+            "R": w.R,
+            "e": w.e,
+            "M": self.hinge_weight,
+            "a_min": v.a_min,
+            "a_max": v.a_max,
+            "desired_gap": v.desired_gap,
+            "vehicle_length": v.vehicle_length,
+            "driver": {
+                "v0": d.v0,
+                "beta": d.beta,
+                "s_c": d.s_c,
+                "alpha": d.alpha,
+                "sigma0": d.sigma0,
+                "intervals": d.intervals,
+            },
+        }
+
+
+def spec_hash(config: SdhlConfig) -> str:
+    """Hash of everything the generated code depends on (acados-style reuse check)."""
+    payload = {"generator": GENERATOR_VERSION, "config": config.to_dict()}
+    text = json.dumps(payload, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+_DRIVER_FIELDS = ("v0", "beta", "s_c", "alpha", "sigma0", "intervals")
+
+
+def driver_from_mapping(data: Mapping[str, Any], base: DriverModel | None = None, where: str = "driver") -> DriverModel:
+    """Build a driver model from a ``{"v0", "beta", ...}`` mapping; unknown keys are an error."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(where, "must be a JSON object")
+    unknown = sorted(set(data) - set(_DRIVER_FIELDS))
+    if unknown:
+        raise ConfigError(f"{where}.{unknown[0]}", f"unknown field; valid fields: {', '.join(_DRIVER_FIELDS)}")
+    base = base or DriverModel()
+    return dataclasses.replace(base, **dict(data))
+
+
+def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> SdhlConfig:
+    """Apply a ``params.json`` from ``sdhl calibrate`` (``{"driver": {...}, ...}``) to a configuration."""
+    config = config or SdhlConfig()
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ConfigError("--driver-params", f"file not found: {path}") from None
+    except (OSError, ValueError) as exc:
+        raise ConfigError("--driver-params", f"cannot read {path}: {exc}") from None
+    if not isinstance(data, dict) or "driver" not in data:
+        raise ConfigError("--driver-params", f"{path} must hold a JSON object with a 'driver' object")
+    return dataclasses.replace(config, driver=driver_from_mapping(data["driver"], config.driver))

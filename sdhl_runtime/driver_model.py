@@ -1,0 +1,116 @@
+"""Stochastic driver model of the human leader (paper eq. 11-14), numpy reference.
+
+``a_L(k+1) = beta * (v_op(s) - v_L) + sigma0 * sqrt(v_L) * dW``, ``dW ~ N(0, dt)``, with the optimal velocity
+``v_op(s) = v0 / 2 * (tanh(s / s_c - alpha) + tanh(alpha))`` and ``s`` the leader's radar gap to the background HV.
+
+The discretisation (eq. 13-14) cuts ``[a_min, a_max]`` into ``m`` equal intervals. The Gaussian tails are folded
+into the end intervals, so the probabilities sum to one; each interval's value is the Gaussian mean restricted to
+the (finite) interval, so every value lies inside ``[a_min, a_max]``. The generated C (``codegen``) implements the
+same formulas in the same order of operations; tests compare the two.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from .config import DriverModel
+
+_SQRT2 = math.sqrt(2.0)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+# Below this mass an interval's truncated mean cannot be computed reliably; its value is then the point of the
+# interval nearest to the Gaussian's mean, which is the limit of the truncated mean far in the tail.
+MASS_FLOOR = 1e-250
+# A leader at (or numerically below) standstill has no diffusion: all mass goes to the interval holding the mean.
+SIGMA_FLOOR = 1e-12
+
+
+def optimal_velocity(model: DriverModel, s: float | np.ndarray) -> float | np.ndarray:
+    """v_op(s), eq. 12."""
+    return model.v0 / 2.0 * (np.tanh(np.asarray(s) / model.s_c - model.alpha) + math.tanh(model.alpha))
+
+
+def mean_acceleration(model: DriverModel, v: float | np.ndarray, s: float | np.ndarray) -> float | np.ndarray:
+    """Deterministic part of eq. 11: beta * (v_op(s) - v)."""
+    return model.beta * (optimal_velocity(model, s) - np.asarray(v))
+
+
+def acceleration_std(model: DriverModel, v: float | np.ndarray, dt: float) -> float | np.ndarray:
+    """Standard deviation of a_L over one step: sigma0 * sqrt(v * dt) (v clipped at 0)."""
+    return model.sigma0 * np.sqrt(np.maximum(np.asarray(v, dtype=float), 0.0) * dt)
+
+
+def _upper_tail(z: float) -> float:
+    """P(Z > z) for a standard normal, accurate in both tails."""
+    return 0.5 * math.erfc(z / _SQRT2)
+
+
+def _pdf(z: float) -> float:
+    return _INV_SQRT_2PI * math.exp(-0.5 * z * z)
+
+
+def interval_edges(a_min: float, a_max: float, m: int) -> list[float]:
+    width = (a_max - a_min) / m
+    return [a_min + i * width for i in range(m + 1)]
+
+
+def discretise(mean: float, std: float, a_min: float, a_max: float, m: int) -> tuple[list[float], list[float]]:
+    """Interval probabilities and representative accelerations (eq. 13-14).
+
+    Returns ``(prob, value)``, each of length ``m``; ``sum(prob) == 1`` up to rounding.
+    """
+    edges = interval_edges(a_min, a_max, m)
+    probs: list[float] = []
+    values: list[float] = []
+    if std <= SIGMA_FLOOR:
+        for i in range(m):
+            lo, hi = edges[i], edges[i + 1]
+            inside = (i == 0 and mean < hi) or (i == m - 1 and mean >= lo) or (lo <= mean < hi)
+            probs.append(1.0 if inside and sum(probs) == 0.0 else 0.0)
+            values.append(min(max(mean, lo), hi))
+        return probs, values
+    for i in range(m):
+        lo, hi = edges[i], edges[i + 1]
+        zl, zh = (lo - mean) / std, (hi - mean) / std
+        # Tail folding: the first interval takes (-inf, hi], the last [lo, +inf).
+        tl = 1.0 if i == 0 else _upper_tail(zl)
+        th = 0.0 if i == m - 1 else _upper_tail(zh)
+        probs.append(tl - th)
+        # Truncated-normal mean on the finite interval [lo, hi].
+        mass = _upper_tail(zl) - _upper_tail(zh)
+        if mass > MASS_FLOOR:
+            values.append(mean + std * (_pdf(zl) - _pdf(zh)) / mass)
+        else:
+            values.append(min(max(mean, lo), hi))
+        values[-1] = min(max(values[-1], lo), hi)
+    return probs, values
+
+
+def branch_distribution(
+    model: DriverModel, v: float, s: float, dt: float, a_min: float, a_max: float
+) -> tuple[list[float], list[float]]:
+    """The ``m`` branches of the leader's next acceleration from state (v, s)."""
+    mean = float(mean_acceleration(model, v, s))
+    std = float(acceleration_std(model, v, dt))
+    return discretise(mean, std, a_min, a_max, model.intervals)
+
+
+def sample_acceleration(
+    model: DriverModel, v: float, s: float, dt: float, rng: np.random.Generator
+) -> float:
+    """One draw of eq. 11 (continuous, not discretised): what a simulated human leader does."""
+    dw = rng.normal(0.0, math.sqrt(dt))
+    return float(mean_acceleration(model, v, s)) + model.sigma0 * math.sqrt(max(v, 0.0)) * dw
+
+
+def one_step_loglik(
+    model: DriverModel, v: Sequence[float], s: Sequence[float], a_next: Sequence[float], dt: float
+) -> np.ndarray:
+    """Log-density of observed next-step accelerations under N(mean, sigma0^2 * v * dt)."""
+    v = np.asarray(v, dtype=float)
+    mu = mean_acceleration(model, v, np.asarray(s, dtype=float))
+    var = model.sigma0**2 * np.maximum(v, 1e-6) * dt
+    r = np.asarray(a_next, dtype=float) - mu
+    return -0.5 * (np.log(2.0 * np.pi * var) + r * r / var)
