@@ -1,0 +1,102 @@
+"""SDHL platoon CAN: the DBC file, typed messages, strict encode/decode and E2E protection.
+
+This package knows frames, not control: it turns typed messages in SI units into 8-byte classic CAN frames
+and back, and protects each frame AUTOSAR-E2E-profile-5 style (CRC-16/CCITT-FALSE over the payload and a
+16-bit data ID, plus a 4-bit rolling counter; exact definition in ``can_dbc.e2e``).
+
+Frame IDs (11 bit; follower k = 1..8; the DBC's global comment says the same)::
+
+    AccelCommand_k      0x0A0 + k   controller -> actuator (highest priority)
+    LeaderState         0x100       LeaderRadar 0x101, LeaderPosition 0x102
+    EgoSensors_k        0x110 + k   EgoRangeRate_k   0x120 + k
+    VehicleState_k      0x130 + k   VehiclePosition_k 0x140 + k   VehiclePlan_k 0x150 + k
+    ControllerStatus_k  0x160 + k
+
+E2E data ID of every message: ``0x4000 + frame ID`` (DBC attribute ``E2EDataID``).
+
+Sender: ``Encoder().encode(msg) -> can.Message``. Receiver::
+
+    decoded = decode(frame)                       # FrameError(reason) on a bad frame
+    problem = monitor.check(decoded.frame_id, decoded.counter)   # None, "repeated_counter", "counter_jump"
+
+Any tool can decode the traffic with cantools alone: ``cantools.database.load_file(DBC_PATH)``.
+"""
+
+from __future__ import annotations
+
+from sdhl_runtime.errors import FrameError
+
+from .codec import (
+    DBC_PATH,
+    DECODE_REJECT_REASONS,
+    FRAME_LENGTH,
+    REJECT_REASONS,
+    Decoded,
+    Encoder,
+    decode,
+    encode,
+    frame_id,
+    frame_ids,
+    load_database,
+    message_name,
+)
+from .e2e import COUNTER_MODULO, COUNTER_REJECT_REASONS, CounterMonitor, crc16_ccitt_false, e2e_crc
+from .messages import (
+    FOLLOWER_MESSAGE_TYPES,
+    LEADER_MESSAGE_TYPES,
+    MAX_FOLLOWERS,
+    MESSAGE_TYPES,
+    PLAN_LENGTH,
+    AccelCommand,
+    ControllerStatus,
+    EgoRangeRate,
+    EgoSensors,
+    Fault,
+    LeaderPosition,
+    LeaderRadar,
+    LeaderState,
+    Mode,
+    PlatoonMessage,
+    VehiclePlan,
+    VehiclePosition,
+    VehicleState,
+)
+
+__all__ = [
+    "COUNTER_MODULO",
+    "COUNTER_REJECT_REASONS",
+    "DBC_PATH",
+    "DECODE_REJECT_REASONS",
+    "FOLLOWER_MESSAGE_TYPES",
+    "FRAME_LENGTH",
+    "LEADER_MESSAGE_TYPES",
+    "MAX_FOLLOWERS",
+    "MESSAGE_TYPES",
+    "PLAN_LENGTH",
+    "REJECT_REASONS",
+    "AccelCommand",
+    "ControllerStatus",
+    "CounterMonitor",
+    "Decoded",
+    "EgoRangeRate",
+    "EgoSensors",
+    "Encoder",
+    "Fault",
+    "FrameError",
+    "LeaderPosition",
+    "LeaderRadar",
+    "LeaderState",
+    "Mode",
+    "PlatoonMessage",
+    "VehiclePlan",
+    "VehiclePosition",
+    "VehicleState",
+    "crc16_ccitt_false",
+    "decode",
+    "e2e_crc",
+    "encode",
+    "frame_id",
+    "frame_ids",
+    "load_database",
+    "message_name",
+]
