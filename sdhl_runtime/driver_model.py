@@ -53,7 +53,7 @@ def _pdf(z: float) -> float:
 
 def interval_edges(a_min: float, a_max: float, m: int) -> list[float]:
     width = (a_max - a_min) / m
-    return [a_min + i * width for i in range(m + 1)]
+    return [a_min + i * width for i in range(m)] + [a_max]
 
 
 def discretise(mean: float, std: float, a_min: float, a_max: float, m: int) -> tuple[list[float], list[float]]:
@@ -88,12 +88,23 @@ def discretise(mean: float, std: float, a_min: float, a_max: float, m: int) -> t
     return probs, values
 
 
+def branch_moments(model: DriverModel, v: float, s: float, dt: float) -> tuple[float, float]:
+    """Mean and standard deviation of the leader's next acceleration from state (v, s), scalar.
+
+    Written with ``math`` (the C library) in the same order of operations as the generated C, so the
+    reference tree and the compiled one see bit-identical branch probabilities.
+    """
+    v_op = model.v0 / 2.0 * (math.tanh(s / model.s_c - model.alpha) + math.tanh(model.alpha))
+    mean = model.beta * (v_op - v)
+    std = model.sigma0 * math.sqrt(max(v, 0.0) * dt)
+    return mean, std
+
+
 def branch_distribution(
     model: DriverModel, v: float, s: float, dt: float, a_min: float, a_max: float
 ) -> tuple[list[float], list[float]]:
     """The ``m`` branches of the leader's next acceleration from state (v, s)."""
-    mean = float(mean_acceleration(model, v, s))
-    std = float(acceleration_std(model, v, dt))
+    mean, std = branch_moments(model, v, s, dt)
     return discretise(mean, std, a_min, a_max, model.intervals)
 
 

@@ -1,0 +1,257 @@
+"""Independent numpy reference of the SDHL step: scenario tree, eq. 16 node by node, and a QP solved by Clarabel.
+
+It is written from the paper, not from the C: the tree keeps every node's own state, the cost is summed node by
+node (no per-depth aggregation), the hinge gets one slack per node (eq. 26-29) including the nodes whose gap
+error does not depend on the inputs, and the QP goes to Clarabel, an interior-point solver of different
+lineage. Tests compare the compiled step against it; ``sdhl profile`` uses it for the peer solvers.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sdhl_runtime.config import SdhlConfig
+from sdhl_runtime.driver_model import branch_distribution
+from sdhl_runtime.state import ControllerInput
+
+from .model import GAP_ERR_PRED, LinearModel
+
+PROB_FLOOR = 1e-12  # same rule as the C: branches below this realisation probability are not added
+
+
+@dataclass
+class ReferenceTree:
+    parent: list[int] = field(default_factory=list)
+    depth: list[int] = field(default_factory=list)
+    prob: list[float] = field(default_factory=list)
+    p_branch: list[float] = field(default_factory=list)
+    a_leader: list[float] = field(default_factory=list)
+    a_pred: list[float] = field(default_factory=list)
+    v_leader: list[float] = field(default_factory=list)
+    radar_gap: list[float] = field(default_factory=list)
+    # every candidate that was put on the list and never added: (realisation probability, depth)
+    left_out: list[tuple[float, int]] = field(default_factory=list)
+    # per added node: the m interval probabilities of its children (empty at depth N)
+    child_probs: list[list[float]] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return len(self.parent)
+
+    @property
+    def max_depth(self) -> int:
+        return max(self.depth)
+
+    def children(self, i: int) -> list[int]:
+        return [j for j, p in enumerate(self.parent) if p == i]
+
+
+def initial_state(config: SdhlConfig, s: ControllerInput) -> np.ndarray:
+    """Definition 1: x0 = [h_L* - h_L, v_L - v, h_P* - h_P, v_P - v, a]."""
+    veh = config.vehicle
+    return np.array([
+        veh.desired_leader_gap(s.follower_index) - s.gap_to_leader,
+        s.v_leader - s.v,
+        veh.desired_gap - s.gap_pred,
+        s.v_pred - s.v,
+        s.a,
+    ])
+
+
+def predecessor_accel(s: ControllerInput, depth: int, a_leader: float) -> float:
+    if s.follower_index == 1:
+        return a_leader
+    if s.pred_plan:
+        return s.pred_plan[min(depth - 1, len(s.pred_plan) - 1)]
+    return s.a_pred
+
+
+def build_tree(config: SdhlConfig, s: ControllerInput) -> ReferenceTree:
+    veh, N = config.vehicle, config.tree.horizon
+    v_hv = s.v_leader + s.leader_range_rate
+    t = ReferenceTree()
+    t.parent.append(-1)
+    t.depth.append(0)
+    t.prob.append(1.0)
+    t.p_branch.append(1.0)
+    t.a_leader.append(s.a_leader)
+    t.a_pred.append(s.a_leader if s.follower_index == 1 else s.a_pred)
+    t.v_leader.append(s.v_leader)
+    t.radar_gap.append(s.leader_radar_gap)
+
+    def add(parent: int, p_branch: float, prob: float, a_l: float, a_p: float) -> int:
+        t.parent.append(parent)
+        t.depth.append(t.depth[parent] + 1)
+        t.prob.append(prob)
+        t.p_branch.append(p_branch)
+        t.a_leader.append(a_l)
+        t.a_pred.append(a_p)
+        t.radar_gap.append(t.radar_gap[parent] + veh.dt * (v_hv - t.v_leader[parent]))
+        t.v_leader.append(max(t.v_leader[parent] + veh.dt * a_l, 0.0))
+        return t.n - 1
+
+    if config.controller == "baseline":
+        while t.n < config.n_nodes and t.depth[-1] < N:
+            add(t.n - 1, 1.0, 1.0, s.a_leader, t.a_pred[0])
+        t.child_probs = [[1.0]] * (t.n - 1) + [[]]
+        return t
+
+    heap: list[tuple[float, int, int, float, float]] = []  # (-prob, creation order, parent, p, a)
+    seq = 0
+
+    def push_children(node: int) -> None:
+        nonlocal seq
+        if t.depth[node] >= N:
+            t.child_probs.append([])
+            return
+        probs, values = branch_distribution(config.driver, t.v_leader[node], t.radar_gap[node], veh.dt,
+                                            veh.a_min, veh.a_max)
+        t.child_probs.append(probs)
+        for p, a in zip(probs, values):
+            pi = t.prob[node] * p
+            if pi >= PROB_FLOOR:
+                heapq.heappush(heap, (-pi, seq, node, p, a))
+                seq += 1
+
+    push_children(0)
+    while t.n < config.n_nodes and heap:
+        neg_pi, _, parent, p, a = heapq.heappop(heap)
+        d = t.depth[parent] + 1
+        node = add(parent, p, -neg_pi, a, predecessor_accel(s, d, a))
+        push_children(node)
+    t.left_out = [(-item[0], t.depth[item[2]] + 1) for item in heap]
+    return t
+
+
+@dataclass
+class NodeQP:
+    """Eq. 16 written node by node: x_i = f_i + G_i U for every non-root node i."""
+
+    tree: ReferenceTree
+    free: np.ndarray  # (n, 5) free responses, row 0 = x0
+    G: np.ndarray  # (n, 5, N) input responses, G[0] = 0
+    n_inputs: int  # inputs that some node depends on (= tree depth)
+    config: SdhlConfig
+
+    def states(self, U: np.ndarray) -> np.ndarray:
+        """Simulate every node along the tree with inputs U (independent of ``free``/``G``)."""
+        model = LinearModel.from_config(self.config)
+        t = self.tree
+        X = np.zeros((t.n, 5))
+        X[0] = self.free[0]
+        for i in range(1, t.n):
+            p = t.parent[i]
+            X[i] = model.A @ X[p] + model.B * U[t.depth[p]] + model.C @ np.array([t.a_leader[i], t.a_pred[i]])
+        return X
+
+    def objective(self, U: np.ndarray) -> float:
+        """Eq. 16 at U: sum pi x'Qx over non-root nodes + sum pi R u^2 over non-leaf nodes + M sum pi hinge."""
+        cfg, t = self.config, self.tree
+        U = np.concatenate([np.asarray(U, float), np.zeros(cfg.tree.horizon - len(U))])
+        X = self.states(U)
+        Q = np.diag(cfg.weights.Q)
+        has_child = np.zeros(t.n, bool)
+        for p in t.parent[1:]:
+            has_child[p] = True
+        J = 0.0
+        for i in range(t.n):
+            if i > 0:
+                J += t.prob[i] * X[i] @ Q @ X[i]
+                J += cfg.hinge_weight * t.prob[i] * max(X[i, GAP_ERR_PRED] - cfg.weights.e, 0.0)
+            if has_child[i]:
+                J += t.prob[i] * cfg.weights.R * U[t.depth[i]] ** 2
+        return float(J)
+
+    def quadratic(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """H, g, const of the quadratic part (1/2 U'HU + g'U + const) on all N inputs, node by node."""
+        cfg, t = self.config, self.tree
+        N = cfg.tree.horizon
+        Q = np.diag(cfg.weights.Q)
+        H = np.zeros((N, N))
+        g = np.zeros(N)
+        const = 0.0
+        for i in range(1, t.n):
+            Gi, fi, pi = self.G[i], self.free[i], t.prob[i]
+            H += 2.0 * pi * Gi.T @ Q @ Gi
+            g += 2.0 * pi * Gi.T @ Q @ fi
+            const += pi * fi @ Q @ fi
+        for i in range(t.n):
+            if i in t.parent:
+                H[t.depth[i], t.depth[i]] += 2.0 * t.prob[i] * cfg.weights.R
+        return H, g, float(const)
+
+
+def node_qp(config: SdhlConfig, s: ControllerInput, tree: ReferenceTree | None = None) -> NodeQP:
+    tree = tree or build_tree(config, s)
+    model = LinearModel.from_config(config)
+    N = config.tree.horizon
+    free = np.zeros((tree.n, 5))
+    G = np.zeros((tree.n, 5, N))
+    free[0] = initial_state(config, s)
+    for i in range(1, tree.n):
+        p = tree.parent[i]
+        free[i] = model.A @ free[p] + model.C @ np.array([tree.a_leader[i], tree.a_pred[i]])
+        G[i] = model.A @ G[p]
+        G[i][:, tree.depth[p]] += model.B
+    return NodeQP(tree, free, G, tree.max_depth, config)
+
+
+@dataclass
+class ReferenceSolution:
+    U: np.ndarray  # (N,), unused inputs held at the last used one (as the C does)
+    objective: float
+    status: str
+
+
+def solve_reference(qp: NodeQP, tol: float = 1e-11) -> ReferenceSolution:
+    """Solve the slack form (eq. 26-29) with Clarabel: variables [U_0..U_{D-1}, t_1..t_{n-1}]."""
+    import clarabel
+    import scipy.sparse as sp
+
+    cfg, t = qp.config, qp.tree
+    D = qp.n_inputs
+    H, g, const = qp.quadratic()
+    H, g = H[:D, :D], g[:D]
+    nodes = list(range(1, t.n)) if cfg.hinge_weight > 0 else []
+    m = len(nodes)
+    nv = D + m
+    P = np.zeros((nv, nv))
+    P[:D, :D] = H
+    q = np.concatenate([g, [cfg.hinge_weight * t.prob[i] for i in nodes]])
+    rows, rhs = [], []
+    # t_i >= G_i[gap] U + f_i[gap] - e   ->  G_i[gap] U - t_i <= e - f_i[gap]
+    for j, i in enumerate(nodes):
+        r = np.zeros(nv)
+        r[:D] = qp.G[i][GAP_ERR_PRED, :D]
+        r[D + j] = -1.0
+        rows.append(r)
+        rhs.append(cfg.weights.e - qp.free[i][GAP_ERR_PRED])
+    for j in range(m):  # -t <= 0
+        r = np.zeros(nv)
+        r[D + j] = -1.0
+        rows.append(r)
+        rhs.append(0.0)
+    for k in range(D):  # a_min <= U_k <= a_max
+        r = np.zeros(nv)
+        r[k] = 1.0
+        rows.append(r)
+        rhs.append(cfg.vehicle.a_max)
+        rows.append(-r)
+        rhs.append(-cfg.vehicle.a_min)
+    A = sp.csc_matrix(np.array(rows))
+    settings = clarabel.DefaultSettings()
+    settings.verbose = False
+    settings.tol_gap_abs = tol
+    settings.tol_gap_rel = tol
+    settings.tol_feas = tol
+    settings.tol_ktratio = 1e-9
+    settings.max_iter = 200
+    solver = clarabel.DefaultSolver(sp.csc_matrix(np.triu(P)), q, A, np.array(rhs),
+                                    [clarabel.NonnegativeConeT(len(rhs))], settings)
+    sol = solver.solve()
+    U = np.array(sol.x[:D])
+    U_full = np.concatenate([U, np.full(cfg.tree.horizon - D, U[-1])])
+    return ReferenceSolution(U_full, qp.objective(U_full), str(sol.status))

@@ -1,0 +1,192 @@
+"""Load a compiled solver (ctypes, no casadi) and run the control step: one C call per step.
+
+``Controller(config).step(state) -> StepResult``. The library is refused when its manifest's spec hash does not
+match the configuration (or the hash compiled into the library does not match its manifest). If the solver
+fails or returns a non-finite value, the step returns the own-radar ACC command (inside the bounds) and says so
+in ``status`` (``"fallback:<reason>"``).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from .config import SdhlConfig, spec_hash
+from .errors import SolverError
+from .fallback import AccLaw
+from .state import ControllerInput
+
+DEFAULT_BUILD_DIR = Path("build") / "solvers"
+
+# Must match the enums of codegen/step_template.c.
+IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_VP, IN_AP, IN_GAP_P, \
+    IN_NPLAN, IN_PLAN = range(13)
+(INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
+ INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0) = range(11)
+STATUS_NAMES = {0: "ok", 1: "max_iter", 2: "numerical", 3: "bad_input"}
+TREE_FIELDS = ("parent", "depth", "prob", "a_leader", "a_pred", "v_leader", "radar_gap", "p_branch")
+
+_DP = ctypes.POINTER(ctypes.c_double)
+
+
+@dataclass(frozen=True, slots=True)
+class StepResult:
+    """One control step. ``u0`` is always inside ``[a_min, a_max]``; ``status`` is ``"ok"`` or says why not."""
+
+    u0: float
+    U: tuple[float, ...]
+    objective: float
+    status: str
+    iterations: int
+    nodes: int
+    depth: int
+    time_us: float  # compiled step, measured inside C
+    tree_us: float
+    condense_us: float
+    solve_us: float
+    x0: tuple[float, ...]
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+
+def library_path(config: SdhlConfig, build_dir: Path = DEFAULT_BUILD_DIR) -> Path:
+    return Path(build_dir) / config.solver_name / f"lib{config.solver_name}.so"
+
+
+def _regen_hint(config: SdhlConfig, build_dir: Path) -> str:
+    cmd = f"sdhl generate --controller {config.controller} --nodes {config.tree.n_max}"
+    if Path(build_dir) != DEFAULT_BUILD_DIR:
+        cmd += f" --build-dir {build_dir}"
+    return f"run `{cmd}` to build it"
+
+
+class Controller:
+    """The compiled SDHL (or baseline) step for one configuration; one instance per follower."""
+
+    def __init__(self, config: SdhlConfig | None = None, build_dir: Path | str = DEFAULT_BUILD_DIR,
+                 fallback: AccLaw | None = None) -> None:
+        self.config = config or SdhlConfig()
+        self.build_dir = Path(build_dir)
+        self.fallback = fallback or AccLaw()
+        lib_path = library_path(self.config, self.build_dir)
+        manifest_path = lib_path.with_name("manifest.json")
+        if not lib_path.exists() or not manifest_path.exists():
+            raise SolverError(f"solver library not found at {lib_path}; {_regen_hint(self.config, self.build_dir)}")
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except (OSError, ValueError) as exc:
+            raise SolverError(f"cannot read {manifest_path} ({exc}); {_regen_hint(self.config, self.build_dir)}") \
+                from None
+        wanted = spec_hash(self.config)
+        if manifest.get("spec_hash") != wanted:
+            raise SolverError(
+                f"solver {lib_path.parent} was built for spec {manifest.get('spec_hash')} but the configuration is "
+                f"spec {wanted}; {_regen_hint(self.config, self.build_dir)}")
+        self.manifest: dict[str, Any] = manifest
+        try:
+            lib = ctypes.CDLL(str(lib_path.resolve()))
+        except OSError as exc:
+            raise SolverError(f"cannot load {lib_path}: {exc}; {_regen_hint(self.config, self.build_dir)}") from None
+        prefix = self.config.solver_name
+        try:
+            fn = {name: getattr(lib, f"{prefix}_{name}") for name in
+                  ("step", "tree", "condensed", "workspace_size", "spec_hash", "horizon", "n_max", "info_len",
+                   "discretise")}
+        except AttributeError as exc:
+            raise SolverError(f"{lib_path} lacks symbol {exc}; {_regen_hint(self.config, self.build_dir)}") from None
+        fn["spec_hash"].restype = ctypes.c_char_p
+        compiled_hash = fn["spec_hash"]().decode()
+        if compiled_hash != wanted:
+            raise SolverError(f"{lib_path} contains spec {compiled_hash}, its manifest and configuration say {wanted}; "
+                              f"{_regen_hint(self.config, self.build_dir)}")
+        self._lib = lib
+        self.horizon = int(fn["horizon"]())
+        self.n_max = int(fn["n_max"]())
+        self._ws = ctypes.create_string_buffer(int(fn["workspace_size"]()))
+        self._in = (ctypes.c_double * (IN_PLAN + self.horizon))()
+        self._U = (ctypes.c_double * self.horizon)()
+        self._info = (ctypes.c_double * int(fn["info_len"]()))()
+        self._step = fn["step"]
+        self._step.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+        self._step.restype = ctypes.c_int
+        self._tree_fn = fn["tree"]
+        self._tree_fn.argtypes = (ctypes.c_void_p, ctypes.c_void_p)
+        self._condensed_fn = fn["condensed"]
+        self._condensed_fn.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+        self._discretise_fn = fn["discretise"]
+        self._discretise_fn.argtypes = (ctypes.c_double, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p)
+        self._args = (ctypes.addressof(self._in), ctypes.addressof(self._U), ctypes.addressof(self._info),
+                      ctypes.addressof(self._ws))
+        self.a_min = self.config.vehicle.a_min
+        self.a_max = self.config.vehicle.a_max
+
+    # -- the hot path ---------------------------------------------------------------------------------------
+
+    def step(self, s: ControllerInput) -> StepResult:
+        """One control step. ``s`` must already be validated (``state.from_mapping`` or ``validate()``)."""
+        buf = self._in
+        buf[IN_FOLLOWER] = s.follower_index
+        buf[IN_V] = s.v
+        buf[IN_A] = s.a
+        buf[IN_VL] = s.v_leader
+        buf[IN_AL] = s.a_leader
+        buf[IN_GAP_L] = s.gap_to_leader
+        buf[IN_RADAR_GAP] = s.leader_radar_gap
+        buf[IN_RANGE_RATE] = s.leader_range_rate
+        buf[IN_VP] = s.v_pred
+        buf[IN_AP] = s.a_pred
+        buf[IN_GAP_P] = s.gap_pred
+        plan = s.pred_plan
+        n_plan = min(len(plan), self.horizon)
+        buf[IN_NPLAN] = n_plan
+        if n_plan:
+            buf[IN_PLAN:IN_PLAN + n_plan] = plan[:n_plan]
+        code = self._step(*self._args)
+        info = self._info
+        u = self._U[:]
+        if code != 0 or not math.isfinite(u[0]):
+            return self._fallback_result(s, STATUS_NAMES.get(code, f"code_{code}"), info)
+        return StepResult(u[0], tuple(u), info[INFO_OBJECTIVE], "ok", int(info[INFO_ITERS]), int(info[INFO_NODES]),
+                          int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE], info[INFO_T_CONDENSE],
+                          info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]))
+
+    def _fallback_result(self, s: ControllerInput, reason: str, info: Any) -> StepResult:
+        u0 = self.fallback.command(s.v, s.gap_pred, s.v_pred - s.v, self.a_min, self.a_max)
+        return StepResult(u0, (u0,) * self.horizon, math.nan, f"fallback:{reason}", int(info[INFO_ITERS]),
+                          int(info[INFO_NODES]), int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE],
+                          info[INFO_T_CONDENSE], info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]))
+
+    # -- inspection (not in the hot path) ---------------------------------------------------------------------
+
+    def tree(self) -> dict[str, list[float]]:
+        """The scenario tree of the last step (``sdhl solve`` contract plus ``p_branch``)."""
+        out = (ctypes.c_double * (len(TREE_FIELDS) * self.n_max))()
+        n = self._tree_fn(ctypes.addressof(self._ws), ctypes.addressof(out))
+        tree: dict[str, list[Any]] = {}
+        for i, name in enumerate(TREE_FIELDS):
+            values = list(out[i * self.n_max:i * self.n_max + n])
+            tree[name] = [int(v) for v in values] if name in ("parent", "depth") else values
+        return tree
+
+    def condensed(self) -> tuple[list[list[float]], list[float], float, float]:
+        """H (N x N), g, and the quadratic and hinge constants of the last step's condensed QP."""
+        N = self.horizon
+        H = (ctypes.c_double * (N * N))()
+        g = (ctypes.c_double * N)()
+        c = (ctypes.c_double * 2)()
+        self._condensed_fn(ctypes.addressof(self._ws), ctypes.addressof(H), ctypes.addressof(g), ctypes.addressof(c))
+        return [list(H[r * N:(r + 1) * N]) for r in range(N)], list(g), c[0], c[1]
+
+    def discretise(self, mean: float, std: float) -> tuple[list[float], list[float]]:
+        """The compiled interval discretisation (eq. 13-14), for checking against the reference."""
+        m = self.config.driver.intervals
+        p = (ctypes.c_double * m)()
+        a = (ctypes.c_double * m)()
+        self._discretise_fn(mean, std, ctypes.addressof(p), ctypes.addressof(a))
+        return list(p), list(a)
