@@ -82,7 +82,7 @@ typedef struct {
     double U[N_H], t[NMAX];
     double s[NCON_MAX], lam[NCON_MAX], ds[NCON_MAX], dlam[NCON_MAX], rp[NCON_MAX], rc[NCON_MAX];
     double dU[N_H], dt_[NMAX], rdU[N_H], rdt[NMAX];
-    double K[N_H * N_H], rhs[N_H], Wd[N_H], vd[N_H];
+    double K[N_H * N_H], rhs[N_H], Wd[N_H], vd[N_H], zd[N_H];
     double ds_aff[NCON_MAX], dlam_aff[NCON_MAX];
     const double *cond_arg[3];
     double *cond_res[2];
@@ -124,19 +124,26 @@ void ${prefix}_discretise(double mean, double sd, double *prob, double *value) {
         }
         return;
     }
-    for (i = 0; i < M_INT; ++i) {
-        double lo = edge(i), hi = edge(i + 1);
-        double zl = (lo - mean) / sd, zh = (hi - mean) / sd;
-        double tl = i == 0 ? 1.0 : upper_tail(zl);
-        double th = i == M_INT - 1 ? 0.0 : upper_tail(zh);
-        double mass = upper_tail(zl) - upper_tail(zh);
-        double v;
-        prob[i] = tl - th;
-        if (mass > MASS_FLOOR)
-            v = mean + sd * (std_pdf(zl) - std_pdf(zh)) / mass;
-        else
-            v = clampd(mean, lo, hi);
-        value[i] = clampd(v, lo, hi);
+    {
+        /* each edge's tail and density once: m + 1 erfc/exp instead of 4m */
+        double tail[M_INT + 1], dens[M_INT + 1];
+        for (i = 0; i <= M_INT; ++i) {
+            double z = (edge(i) - mean) / sd;
+            tail[i] = upper_tail(z);
+            dens[i] = std_pdf(z);
+        }
+        for (i = 0; i < M_INT; ++i) {
+            double tl = i == 0 ? 1.0 : tail[i];
+            double th = i == M_INT - 1 ? 0.0 : tail[i + 1];
+            double mass = tail[i] - tail[i + 1];
+            double v;
+            prob[i] = tl - th;
+            if (mass > MASS_FLOOR)
+                v = mean + sd * (dens[i] - dens[i + 1]) / mass;
+            else
+                v = clampd(mean, edge(i), edge(i + 1));
+            value[i] = clampd(v, edge(i), edge(i + 1));
+        }
     }
 }
 
@@ -317,6 +324,12 @@ static double gap_dot(int d, const double *u, int n) {
     return acc;
 }
 
+/* zd[d-1] = h_d . u for every depth: the hinge rows of one depth share h_d, so each product is computed once */
+static void depth_dots(const double *u, int n, double *zd) {
+    int d;
+    for (d = 1; d <= N_H; ++d) zd[d - 1] = GAP_ROW_NONZERO[d - 1] ? gap_dot(d, u, n) : 0.0;
+}
+
 /* in-place Cholesky of the n x n (row-major, stride N_H) matrix; 0 on success */
 static int cholesky(double *K, int n) {
     int i, j, k;
@@ -359,13 +372,18 @@ static void residuals(ws_t *w) {
         for (c = 0; c < n; ++c) acc += w->H[r * N_H + c] * w->U[c];
         w->rdU[r] = acc - w->lam[ob + r] + w->lam[ou + r];
     }
+    depth_dots(w->U, n, w->zd);
+    memset(w->vd, 0, sizeof w->vd);
     for (j = 0; j < nh; ++j) {
         int d = w->h_depth[j];
-        for (k = 0; k < n; ++k) w->rdU[k] += w->lam[j] * GAP_ROW[d - 1][k];
+        w->vd[d - 1] += w->lam[j];
         w->rdt[j] = w->h_cost[j] - w->lam[j] - w->lam[nh + j];
-        w->rp[j] = w->t[j] - gap_dot(d, w->U, n) - w->h_off[j] - w->s[j];
+        w->rp[j] = w->t[j] - w->zd[d - 1] - w->h_off[j] - w->s[j];
         w->rp[nh + j] = w->t[j] - w->s[nh + j];
     }
+    for (j = 0; j < N_H; ++j)
+        if (w->vd[j] != 0.0)
+            for (k = 0; k < n; ++k) w->rdU[k] += w->vd[j] * GAP_ROW[j][k];
     for (k = 0; k < n; ++k) {
         w->rp[ob + k] = w->U[k] - AMIN - w->s[ob + k];
         w->rp[ou + k] = AMAX - w->U[k] - w->s[ou + k];
@@ -421,9 +439,10 @@ static void newton(ws_t *w, const double *rc, double *ds, double *dlam) {
             for (k = 0; k < n; ++k) w->rhs[k] += w->vd[j] * GAP_ROW[j][k];
     memcpy(w->dU, w->rhs, sizeof(double) * (size_t)n);
     chol_solve(w->K, n, w->dU);
+    depth_dots(w->dU, n, w->zd);
     for (j = 0; j < nh; ++j) {
         double d1 = w->lam[j] / w->s[j], d2 = w->lam[nh + j] / w->s[nh + j];
-        double hdu = gap_dot(w->h_depth[j], w->dU, n);
+        double hdu = w->zd[w->h_depth[j] - 1];
         w->dt_[j] = (w->dt_[j] + d1 * hdu) / (d1 + d2);
         ds[j] = w->dt_[j] - hdu + w->rp[j];
         ds[nh + j] = w->dt_[j] + w->rp[nh + j];
@@ -467,8 +486,9 @@ static int solve_qp(ws_t *w, int *iters) {
         w->lam[ob + k] = gscale;
         w->lam[ou + k] = gscale;
     }
+    depth_dots(w->U, n, w->zd);
     for (j = 0; j < nh; ++j) {
-        double z = gap_dot(w->h_depth[j], w->U, n) + w->h_off[j];
+        double z = w->zd[w->h_depth[j] - 1] + w->h_off[j];
         w->t[j] = (z > 0.0 ? z : 0.0) + 1.0;
         w->s[j] = w->t[j] - z;
         w->s[nh + j] = w->t[j];
