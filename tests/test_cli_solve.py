@@ -1,0 +1,135 @@
+"""`sdhl generate` / `sdhl solve` as a user runs them: JSON contract, exit codes, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from sdhl_runtime.config import SdhlConfig
+
+from _solvers import ROOT, TEST_BUILD, ensure
+
+STATE = {
+    "follower_index": 2,
+    "ego": {"v": 17.0, "a": 0.0},
+    "leader": {"v": 16.0, "a": -1.0, "gap_to_ego": 33.0, "radar_gap": 15.0, "radar_range_rate": -1.0},
+    "predecessor": {"v": 16.5, "a": -0.5, "gap": 14.0, "plan": [-0.5, -0.8]},
+}
+
+
+def sdhl(*args: str, stdin: str | None = None) -> subprocess.CompletedProcess:
+    exe = [sys.executable, "-m", "sdhl_runtime.cli"]
+    return subprocess.run([*exe, *args], input=stdin, capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+@pytest.fixture(scope="module", autouse=True)
+def solvers():
+    ensure(SdhlConfig())
+    ensure(SdhlConfig(controller="baseline"))
+
+
+def test_solve_json_contract(tmp_path):
+    path = tmp_path / "state.json"
+    path.write_text(json.dumps(STATE))
+    for controller in ("sdhl", "baseline"):
+        out = sdhl("solve", "--state", str(path), "--controller", controller, "--json", "--build-dir", str(TEST_BUILD))
+        assert out.returncode == 0, out.stderr
+        res = json.loads(out.stdout)
+        for key in ("u0", "U", "objective", "status", "solve_time_us", "x0", "params", "tree"):
+            assert key in res
+        assert res["status"] == "ok"
+        assert len(res["U"]) == 10 and res["U"][0] == res["u0"]
+        assert -5.0 <= res["u0"] <= 3.0
+        assert res["x0"] == pytest.approx([2 * 15 + 4.5 - 33.0, -1.0, 1.0, -0.5, 0.0])
+        p = res["params"]
+        for key in ("dt", "horizon", "n_max", "tau_a", "Q", "R", "e", "M", "a_min", "a_max", "desired_gap",
+                    "vehicle_length", "driver"):
+            assert key in p
+        assert set(p["driver"]) >= {"v0", "beta", "s_c", "alpha", "sigma0", "intervals"}
+        tree = res["tree"]
+        for key in ("parent", "depth", "prob", "a_leader", "a_pred", "v_leader", "radar_gap"):
+            assert len(tree[key]) == res["nodes"]
+        assert tree["parent"][0] == -1
+        assert res["nodes"] == (50 if controller == "sdhl" else 11)
+
+
+@pytest.mark.parametrize("text, field", [
+    ("{not json", "malformed JSON"),
+    ("[1, 2]", "state"),
+    (json.dumps({**STATE, "ego": {"a": 0.0}}), "ego.v"),
+    (json.dumps({k: v for k, v in STATE.items() if k != "leader"}), "leader"),
+    (json.dumps({**STATE, "predecessor": {"v": 1.0, "a": 0.0}}), "predecessor.gap"),
+    (json.dumps({**STATE, "ego": {"v": -3.0, "a": 0.0}}), "ego.v"),
+    ('{"follower_index": 1, "ego": {"v": NaN, "a": 0}, "leader": {}}', "ego.v"),
+    (json.dumps({**STATE, "leader": {**STATE["leader"], "v": "fast"}}), "leader.v"),
+    (json.dumps({**STATE, "follower_index": 0}), "follower_index"),
+    (json.dumps({**STATE, "predecessor": {**STATE["predecessor"], "plan": [0.0, 1e9]}}), "predecessor.plan[1]"),
+    (json.dumps({**STATE, "leader": {**STATE["leader"], "radar_gap": -1}}), "leader.radar_gap"),
+])
+def test_bad_state_exits_2_with_one_line_naming_field(text, field):
+    out = sdhl("solve", "--state", "-", "--json", "--build-dir", str(TEST_BUILD), stdin=text)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0], out.stderr
+    assert "Traceback" not in out.stderr and out.stdout == ""
+
+
+def test_missing_library_says_how_to_regenerate(tmp_path):
+    path = tmp_path / "state.json"
+    path.write_text(json.dumps(STATE))
+    out = sdhl("solve", "--state", str(path), "--build-dir", str(tmp_path / "nowhere"))
+    assert out.returncode == 2
+    assert len(out.stderr.strip().splitlines()) == 1
+    assert "sdhl generate" in out.stderr and "not found" in out.stderr
+
+
+def test_mismatched_library_is_refused_naming_both_hashes(tmp_path):
+    path = tmp_path / "state.json"
+    path.write_text(json.dumps(STATE))
+    build = tmp_path / "build"
+    shutil.copytree(TEST_BUILD / "sdhl_n50", build / "sdhl_n50")
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"driver": {"v0": 25.0, "beta": 1.0, "s_c": 6.0, "alpha": 2.0, "sigma0": 0.4}}))
+    out = sdhl("solve", "--state", str(path), "--build-dir", str(build), "--driver-params", str(params))
+    assert out.returncode == 2
+    msg = out.stderr.strip()
+    from sdhl_runtime.config import load_driver_params, spec_hash
+
+    assert spec_hash(SdhlConfig()) in msg and spec_hash(load_driver_params(params)) in msg
+    assert "sdhl generate" in msg and len(msg.splitlines()) == 1
+
+
+def test_generate_reuses_when_spec_unchanged(tmp_path):
+    out = sdhl("generate", "--nodes", "12", "--controller", "sdhl", "--out", str(tmp_path), "--json")
+    assert out.returncode == 0, out.stderr
+    first = json.loads(out.stdout)["solvers"][0]
+    assert first["reused"] is False
+    manifest = json.loads((tmp_path / "sdhl_n12" / "manifest.json").read_text())
+    assert manifest["spec_hash"] == first["spec_hash"]
+    assert manifest["params"]["n_max"] == 12 and "casadi_version" in manifest
+    again = json.loads(sdhl("generate", "--nodes", "12", "--controller", "sdhl", "--out", str(tmp_path),
+                            "--json").stdout)["solvers"][0]
+    assert again["reused"] is True
+
+
+def test_generate_records_driver_params_in_manifest(tmp_path):
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"driver": {"v0": 21.0, "beta": 1.5, "s_c": 5.0, "alpha": 2.5, "sigma0": 0.35}}))
+    out = sdhl("generate", "--nodes", "8", "--controller", "sdhl", "--out", str(tmp_path / "b"),
+               "--driver-params", str(params), "--json")
+    assert out.returncode == 0, out.stderr
+    manifest = json.loads((tmp_path / "b" / "sdhl_n8" / "manifest.json").read_text())
+    assert manifest["params"]["driver"]["v0"] == 21.0 and manifest["params"]["driver"]["sigma0"] == 0.35
+
+
+def test_bad_driver_params_exit_2(tmp_path):
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"driver": {"v0": -1.0}}))
+    out = sdhl("generate", "--out", str(tmp_path), "--driver-params", str(params))
+    assert out.returncode == 2 and "driver.v0" in out.stderr

@@ -1,0 +1,297 @@
+"""The compiled step against the independent numpy/Clarabel reference, the tree rules, bounds and fallbacks."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from codegen.model import GAP_ERR_PRED
+from codegen.reference import PROB_FLOOR, build_tree, node_qp, solve_reference
+from sdhl_runtime.config import SdhlConfig, Vehicle, TreeSpec
+from sdhl_runtime.driver_model import branch_distribution, discretise
+from sdhl_runtime.state import ControllerInput
+
+from _solvers import ROOT, controller
+
+SDHL = SdhlConfig()
+BASELINE = SdhlConfig(controller="baseline")
+
+
+def random_state(rng: np.random.Generator) -> ControllerInput:
+    """Wide but physical states: small and large gaps, closing and opening, braking leaders, plans."""
+    k = int(rng.integers(1, 4))
+    v = float(rng.uniform(2.0, 30.0))
+    v_l = max(0.0, v + float(rng.uniform(-5.0, 5.0)))
+    gap_p = float(rng.uniform(3.0, 30.0))
+    a_l = float(rng.uniform(-5.0, 2.5))
+    s = float(rng.uniform(3.0, 60.0))
+    rr = float(rng.uniform(-6.0, 6.0))
+    if k == 1:
+        return ControllerInput(1, v, float(rng.uniform(-3, 2)), v_l, a_l, gap_p, s, rr, v_l, a_l, gap_p)
+    gap_l = SDHL.vehicle.desired_leader_gap(k) + float(rng.uniform(-12.0, 12.0))
+    plan = tuple(float(x) for x in rng.uniform(-4.0, 2.0, size=int(rng.integers(0, 6))))
+    return ControllerInput(k, v, float(rng.uniform(-3, 2)), v_l, a_l, gap_l, s, rr,
+                           max(0.0, v + float(rng.uniform(-5, 5))), float(rng.uniform(-4, 2)), gap_p, plan)
+
+
+STATES = [random_state(np.random.default_rng(seed)) for seed in range(240)]
+
+
+@pytest.fixture(scope="module")
+def sdhl():
+    return controller(SDHL)
+
+
+@pytest.fixture(scope="module")
+def baseline():
+    return controller(BASELINE)
+
+
+def test_tree_matches_reference(sdhl):
+    for s in STATES:
+        sdhl.step(s)
+        tree = sdhl.tree()
+        ref = build_tree(SDHL, s)
+        assert tree["parent"] == ref.parent
+        assert tree["depth"] == ref.depth
+        for name in ("prob", "p_branch", "a_leader", "a_pred", "v_leader", "radar_gap"):
+            np.testing.assert_allclose(tree[name], getattr(ref, name), rtol=1e-12, atol=1e-12, err_msg=name)
+
+
+def test_tree_is_best_first_and_within_horizon(sdhl):
+    """No candidate left out has a larger realisation probability than any node that was added."""
+    dt, lo, hi = SDHL.vehicle.dt, SDHL.vehicle.a_min, SDHL.vehicle.a_max
+    N = SDHL.tree.horizon
+    for s in STATES[:80]:
+        sdhl.step(s)
+        t = sdhl.tree()
+        n = len(t["parent"])
+        assert n <= SDHL.tree.n_max and max(t["depth"]) <= N
+        added = {}
+        for i in range(1, n):
+            added.setdefault(t["parent"][i], []).append(t["p_branch"][i])
+        smallest_added = min(t["prob"][1:])
+        for i in range(n):
+            if t["depth"][i] >= N:
+                continue
+            # the candidates of node i, recomputed with the compiled discretisation from the node's leader state
+            mean_std = _moments(t["v_leader"][i], t["radar_gap"][i], dt)
+            probs, _ = sdhl.discretise(*mean_std)
+            taken = sorted(added.get(i, []))
+            left = sorted(probs)
+            for p in taken:
+                left.remove(min(left, key=lambda q: abs(q - p)))
+            for p in left:
+                pi = t["prob"][i] * p
+                if pi >= PROB_FLOOR and n == SDHL.tree.n_max:
+                    assert pi <= smallest_added * (1 + 1e-12)
+        assert all(t["prob"][i] <= t["prob"][t["parent"][i]] for i in range(1, n))
+    del lo, hi
+
+
+def _moments(v: float, s: float, dt: float) -> tuple[float, float]:
+    from sdhl_runtime.driver_model import branch_moments
+
+    return branch_moments(SDHL.driver, v, s, dt)
+
+
+@given(mean=st.floats(-30, 30), std=st.floats(0, 5))
+@settings(max_examples=300, deadline=None)
+def test_discretisation_sums_to_one_and_matches_reference(mean, std):
+    ctrl = controller(SDHL)
+    p, a = ctrl.discretise(mean, std)
+    p_ref, a_ref = discretise(mean, std, SDHL.vehicle.a_min, SDHL.vehicle.a_max, SDHL.driver.intervals)
+    assert math.isclose(sum(p), 1.0, abs_tol=1e-12)
+    assert all(x >= 0.0 for x in p)
+    np.testing.assert_allclose(p, p_ref, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(a, a_ref, rtol=0, atol=1e-12)
+    edges = np.linspace(SDHL.vehicle.a_min, SDHL.vehicle.a_max, SDHL.driver.intervals + 1)
+    for i, value in enumerate(a):
+        assert edges[i] - 1e-12 <= value <= edges[i + 1] + 1e-12
+
+
+def test_discretisation_is_gaussian_mass():
+    """Interior interval masses equal the Gaussian CDF differences (scipy as the independent reference)."""
+    from scipy.stats import norm
+
+    mean, std = 0.3, 0.7
+    p, a = discretise(mean, std, -5.0, 3.0, 8)
+    for i, (lo, hi) in enumerate(zip(np.linspace(-5, 3, 9)[:-1], np.linspace(-5, 3, 9)[1:])):
+        lo_cdf = 0.0 if i == 0 else norm.cdf(lo, mean, std)
+        hi_cdf = 1.0 if i == 7 else norm.cdf(hi, mean, std)
+        assert p[i] == pytest.approx(hi_cdf - lo_cdf, abs=1e-14)
+        if norm.cdf(hi, mean, std) - norm.cdf(lo, mean, std) > 1e-9:
+            ref_mean = norm.expect(lambda x: x, loc=mean, scale=std, lb=lo, ub=hi, conditional=True)
+            assert a[i] == pytest.approx(ref_mean, abs=1e-7)
+
+
+def test_condensed_matrices_match_node_by_node_reference(sdhl):
+    for s in STATES[:100]:
+        r = sdhl.step(s)
+        H, g, const_quad, const_hinge = sdhl.condensed()
+        qp = node_qp(SDHL, s)
+        H_ref, g_ref, c_ref = qp.quadratic()
+        D = r.depth
+        np.testing.assert_allclose(np.array(H)[:D, :D], H_ref[:D, :D], rtol=1e-11, atol=1e-11)
+        np.testing.assert_allclose(g[:D], g_ref[:D], rtol=1e-11, atol=1e-9)
+        assert const_quad == pytest.approx(c_ref, rel=1e-11, abs=1e-11)
+        # the hinge constants are the nodes at depth 1-2, whose gap error cannot depend on U (actuator lag)
+        hinge_const = sum(SDHL.weights.M * qp.tree.prob[i] * max(qp.free[i][GAP_ERR_PRED] - SDHL.weights.e, 0.0)
+                          for i in range(1, qp.tree.n) if qp.tree.depth[i] <= 2)
+        assert const_hinge == pytest.approx(hinge_const, rel=1e-11, abs=1e-11)
+
+
+@pytest.mark.parametrize("config", [SDHL, BASELINE], ids=["sdhl", "baseline"])
+def test_step_matches_clarabel_on_random_states(config):
+    ctrl = controller(config)
+    hinge_active = bounds_binding = 0
+    for s in STATES:
+        r = ctrl.step(s)
+        assert r.ok, r.status
+        qp = node_qp(config, s)
+        ref = solve_reference(qp)
+        assert ref.status in ("Solved", "AlmostSolved")
+        assert abs(r.u0 - ref.U[0]) <= 1e-5, (s, r.u0, ref.U[0])
+        assert r.objective == pytest.approx(ref.objective, rel=1e-7)
+        # the objective the C reports is eq. 16 at its U, evaluated independently by simulating the tree
+        assert r.objective == pytest.approx(qp.objective(np.array(r.U)), rel=1e-9)
+        X = qp.states(np.array(r.U))
+        hinge_active += int(config.hinge_weight > 0 and np.any(X[1:, GAP_ERR_PRED] > config.weights.e + 1e-6))
+        bounds_binding += int(np.any(np.isclose(r.U[:r.depth], config.vehicle.a_min))
+                              or np.any(np.isclose(r.U[:r.depth], config.vehicle.a_max)))
+    assert bounds_binding >= 40
+    if config.hinge_weight > 0:
+        assert hinge_active >= 40
+
+
+def _analytic_config(horizon: int) -> SdhlConfig:
+    return SdhlConfig(controller="baseline", tree=TreeSpec(horizon=horizon, n_max=horizon + 1))
+
+
+def test_baseline_equals_hand_checked_one_step_mpc():
+    """N = 1: x1 = A x0 + B u + C w, J = x1'Q x1 + R u^2, so u* = -b q5 x1free[a] / (b^2 q5 + R), b = dt / tau."""
+    config = _analytic_config(1)
+    ctrl = controller(config)
+    dt, tau = config.vehicle.dt, config.vehicle.tau_a
+    b = dt / tau
+    q = config.weights.Q
+    R = config.weights.R
+    # in equilibrium except for the ego's own acceleration a0: only the lag state is excited
+    for a0 in (1.0, -2.0, 0.4):
+        s = ControllerInput(1, 17.0, a0, 17.0, 0.0, 15.0, 19.4, 0.0, 17.0, 0.0, 15.0)
+        r = ctrl.step(s)
+        x1_free_a = (1.0 - b) * a0
+        u_star = -b * q[4] * x1_free_a / (b * b * q[4] + R)
+        assert r.u0 == pytest.approx(u_star, abs=1e-9)
+        # objective: the two speed-difference states pick up -dt * a0 each step
+        dv = -dt * a0
+        J = q[1] * dv * dv + q[3] * dv * dv + q[4] * (x1_free_a + b * u_star) ** 2 + R * u_star**2
+        assert r.objective == pytest.approx(J, rel=1e-9)
+    # with a cheap input, the unconstrained optimum for a strongly negative a0 lies beyond a_max: the bound binds
+    cheap = dataclasses.replace(config, weights=dataclasses.replace(config.weights, R=0.01))
+    s = ControllerInput(1, 17.0, -15.0, 17.0, 0.0, 15.0, 19.4, 0.0, 17.0, 0.0, 15.0)
+    u_free = -b * q[4] * (1.0 - b) * -15.0 / (b * b * q[4] + 0.01)
+    assert u_free > config.vehicle.a_max
+    assert controller(cheap).step(s).u0 == pytest.approx(config.vehicle.a_max, abs=1e-9)
+
+
+def test_baseline_holds_measured_disturbances(baseline):
+    s = STATES[5]
+    baseline.step(s)
+    t = baseline.tree()
+    assert t["parent"] == list(range(-1, BASELINE.tree.horizon))
+    assert all(p == 1.0 for p in t["prob"])
+    assert all(a == s.a_leader for a in t["a_leader"][1:])
+    expected_pred = s.a_leader if s.follower_index == 1 else s.a_pred
+    assert all(a == expected_pred for a in t["a_pred"][1:])
+
+
+def test_follower_two_uses_fresh_plan_then_holds_last(sdhl):
+    plan = (-1.0, -2.0, -3.0)
+    s = ControllerInput(2, 17.0, 0.0, 17.0, 0.0, 34.5, 19.4, 0.0, 17.0, 0.5, 15.0, plan)
+    sdhl.step(s)
+    t = sdhl.tree()
+    for d, a in zip(t["depth"][1:], t["a_pred"][1:]):
+        assert a == plan[min(d - 1, len(plan) - 1)]
+    s_no_plan = ControllerInput(2, 17.0, 0.0, 17.0, 0.0, 34.5, 19.4, 0.0, 17.0, 0.5, 15.0)
+    sdhl.step(s_no_plan)
+    assert set(sdhl.tree()["a_pred"][1:]) == {0.5}
+
+
+@given(
+    v=st.floats(0, 60), a=st.floats(-15, 15), dv=st.floats(-20, 20), gap=st.floats(0, 300),
+    s=st.floats(0, 300), rr=st.floats(-40, 40), a_l=st.floats(-15, 15),
+)
+@settings(max_examples=300, deadline=None)
+def test_command_always_within_bounds(v, a, dv, gap, s, rr, a_l):
+    ctrl = controller(SDHL)
+    v_l = min(max(v + dv, 0.0), 60.0)
+    r = ctrl.step(ControllerInput(1, v, a, v_l, a_l, gap, s, rr, v_l, a_l, gap))
+    assert SDHL.vehicle.a_min <= r.u0 <= SDHL.vehicle.a_max
+    assert all(SDHL.vehicle.a_min <= u <= SDHL.vehicle.a_max for u in r.U)
+    assert r.ok, r.status
+
+
+def test_solver_fault_returns_bounded_fallback_and_says_so():
+    ctrl = controller(SDHL)
+    # A NaN bypassing validation reaches the C, which refuses it: the step must still command inside the bounds.
+    r = ctrl.step(ControllerInput(1, 17.0, 0.0, float("nan"), 0.0, 15.0, 19.4, 0.0, 17.0, 0.0, 15.0))
+    assert r.status == "fallback:bad_input"
+    assert SDHL.vehicle.a_min <= r.u0 <= SDHL.vehicle.a_max
+    # A solver that reports a numerical failure (injected at the C boundary)
+    ctrl._step = lambda *args: 2  # noqa: SLF001 - fault injection
+    r = ctrl.step(STATES[0])
+    assert r.status == "fallback:numerical"
+    assert SDHL.vehicle.a_min <= r.u0 <= SDHL.vehicle.a_max
+    # closing fast on a short gap: the fallback brakes
+    r = ctrl.step(ControllerInput(1, 20.0, 0.0, 10.0, 0.0, 8.0, 19.4, 0.0, 10.0, 0.0, 8.0))
+    assert r.u0 == SDHL.vehicle.a_min
+
+
+def test_generated_c_compiles_with_wall_werror(tmp_path):
+    from codegen.generate import compile_sources, generate_sources
+
+    for config in (SDHL, BASELINE, SdhlConfig(vehicle=Vehicle(tau_a=0.3), tree=TreeSpec(horizon=6, n_max=17))):
+        sources = generate_sources(config)
+        for name, text in sources.items():
+            (tmp_path / name).write_text(text)
+        compile_sources([tmp_path / n for n in sources if n.endswith(".c")], tmp_path / "lib.so")
+        step = [n for n in sources if n.endswith("_step.c")][0]
+        proc = subprocess.run(["gcc", "-std=gnu99", "-Wall", "-Wextra", "-Werror", "-c", str(tmp_path / step),
+                               "-o", str(tmp_path / "step.o")], capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr
+        assert all(t.startswith("/* AUTOGENERATED") for n, t in sources.items() if n.endswith(".c"))
+
+
+def test_runtime_does_not_import_casadi():
+    controller(SDHL)  # make sure the library exists
+    code = (
+        "import sys, json\n"
+        "from sdhl_runtime import Controller\n"
+        "from sdhl_runtime.cli import main\n"
+        "from sdhl_runtime.state import ControllerInput\n"
+        f"c = Controller(build_dir={str(ROOT / 'build' / 'test-solvers')!r})\n"
+        "c.step(ControllerInput(1, 17.0, 0.0, 17.0, 0.0, 15.0, 19.4, 0.0, 17.0, 0.0, 15.0))\n"
+        "bad = [m for m in sys.modules if m.split('.')[0] in ('casadi', 'codegen')]\n"
+        "print(json.dumps(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_branch_distribution_uses_driver_model():
+    """At the OVM equilibrium gap the mean acceleration is zero and the central interval holds most mass."""
+    d = SDHL.driver
+    v = 17.0
+    s_eq = d.s_c * (math.atanh(2 * v / d.v0 - math.tanh(d.alpha)) + d.alpha)
+    p, a = branch_distribution(d, v, s_eq, 0.1, -5.0, 3.0)
+    best = int(np.argmax(p))
+    assert -8 / 7 * 0.5 < a[best] < 8 / 7 * 0.75
+    assert p[best] > 0.75
