@@ -1,0 +1,114 @@
+"""Figures of a calibration: replayed vs recorded followers, and the one-step residuals (matplotlib, Agg)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from sdhl_runtime.config import DriverModel
+
+from .calib_data import Pair, one_step_samples
+from .calib_sim import TrajectoryBatch
+from .calibration import CalibrationResult, Z50, Z90, residuals
+
+MAX_PAIRS = 4
+
+
+def _pick(pairs: list[Pair], k: int) -> list[Pair]:
+    """Up to ``k`` pairs, alternating over source files, longest first within each."""
+    by_src: dict[str, list[Pair]] = {}
+    for p in sorted(pairs, key=lambda p: -p.n):
+        by_src.setdefault(p.source, []).append(p)
+    out: list[Pair] = []
+    while len(out) < k and any(by_src.values()):
+        for group in by_src.values():
+            if group and len(out) < k:
+                out.append(group.pop(0))
+    return out
+
+
+def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from scipy.stats import norm
+
+    pairs = result.validation_pairs or result.train
+    label = "validation" if result.validation_pairs else "training (no holdout)"
+    shown = _pick(list(pairs), MAX_PAIRS)
+    fitted, paper = result.driver, DriverModel()
+    batch = TrajectoryBatch(shown)
+    sim_fit = batch.simulate([fitted.v0, fitted.beta, fitted.s_c, fitted.alpha])
+    sim_pap = batch.simulate([paper.v0, paper.beta, paper.s_c, paper.alpha])
+    written: list[Path] = []
+
+    fig, axes = plt.subplots(2, len(shown), figsize=(4.8 * len(shown), 6.4), squeeze=False)
+    for c, p in enumerate(shown):
+        t = p.t - p.t[0]
+        for r, (obs, idx, unit) in enumerate(((p.gap, 1, "gap [m]"), (p.v_follower, 0, "follower speed [m/s]"))):
+            ax = axes[r, c]
+            ax.plot(t, obs, color="k", lw=1.2, label="recorded")
+            ax.plot(t, sim_fit[c][idx], color="tab:blue", lw=1.0, label="fitted")
+            ax.plot(t, sim_pap[c][idx], color="tab:red", lw=0.9, ls="--", label="paper Table 2")
+            if r == 1:
+                ax.plot(t, p.v_leader, color="0.6", lw=0.8, label="leader speed")
+                ax.set_xlabel("t [s]")
+            ax.set_ylabel(unit)
+            ax.grid(alpha=0.3)
+            if r == 0:
+                ax.set_title(f"pair {p.pair_id} ({Path(p.source).stem.split('_')[0]})")
+                top = float(np.percentile(np.concatenate([obs, sim_fit[c][idx]]), 99.5))
+                ax.set_ylim(0, max(top * 1.3, 5.0))
+        axes[1, 0].legend(fontsize=8, loc="best")
+    fig.suptitle(f"Replay against the recorded leader, {label} pairs")
+    fig.tight_layout()
+    path = out_dir / "replay_gap_speed.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+
+    samples = one_step_samples(list(pairs), result.fit["smoothing"]["window_s"], result.fit["v_min_likelihood"])
+    theta = np.array([fitted.v0, fitted.beta, fitted.s_c, fitted.alpha])
+    z = residuals(theta, samples) / (fitted.sigma0 * np.sqrt(samples.v * result.fit["dt"]))
+    fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.4))
+    lim = float(np.percentile(np.abs(z), 99.5))
+    ax1.hist(np.clip(z, -lim, lim), bins=120, density=True, color="tab:blue", alpha=0.7, label="standardised residual")
+    xs = np.linspace(-lim, lim, 400)
+    ax1.plot(xs, norm.pdf(xs), color="k", label="N(0, 1)")
+    for q in (Z50, Z90):
+        ax1.axvline(q, color="0.4", ls=":")
+        ax1.axvline(-q, color="0.4", ls=":")
+    ax1.set_xlabel("r / (sigma0 sqrt(v dt))")
+    ax1.set_title(f"one-step residuals ({label}, v >= {result.fit['v_min_likelihood']:g} m/s)")
+    ax1.legend(fontsize=8)
+    zs = np.sort(z)
+    probs = (np.arange(zs.size) + 0.5) / zs.size
+    step = max(zs.size // 4000, 1)
+    ax2.plot(norm.ppf(probs[::step]), zs[::step], ".", ms=2, color="tab:blue")
+    ax2.plot([-4, 4], [-4, 4], color="k", lw=0.8)
+    ax2.set_xlabel("normal quantile")
+    ax2.set_ylabel("residual quantile")
+    ax2.set_title("QQ plot")
+    ax2.grid(alpha=0.3)
+    bins = np.unique(np.percentile(samples.v, np.linspace(0, 100, 11)))
+    which = np.clip(np.digitize(samples.v, bins) - 1, 0, len(bins) - 2)
+    mids = [0.5 * (bins[i] + bins[i + 1]) for i in range(len(bins) - 1)]
+    cov90 = [float(np.mean(np.abs(z[which == i]) <= Z90)) if (which == i).any() else np.nan for i in range(len(mids))]
+    cov50 = [float(np.mean(np.abs(z[which == i]) <= Z50)) if (which == i).any() else np.nan for i in range(len(mids))]
+    ax3.plot(mids, cov90, "o-", label="inside 90 % interval")
+    ax3.plot(mids, cov50, "s-", label="inside 50 % interval")
+    ax3.axhline(0.9, color="tab:blue", ls=":")
+    ax3.axhline(0.5, color="tab:orange", ls=":")
+    ax3.set_ylim(0, 1)
+    ax3.set_xlabel("follower speed v(k) [m/s] (deciles)")
+    ax3.set_title("interval coverage by speed")
+    ax3.legend(fontsize=8)
+    ax3.grid(alpha=0.3)
+    fig.tight_layout()
+    path = out_dir / "residuals.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+    return written

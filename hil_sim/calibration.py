@@ -1,0 +1,547 @@
+"""Calibration of the stochastic driver model (paper eq. 11-12) on real leader-follower pairs (issue 6).
+
+``a(k+1) = beta * (v_op(gap(k)) - v(k)) + sigma0 * sqrt(v(k)) * dW``, ``dW ~ N(0, dt)``,
+``v_op(s) = v0 / 2 * (tanh(s / s_c - alpha) + tanh(alpha))``.
+
+Method ``de`` (default), in two stages:
+
+1. The deterministic part ``(v0, beta, s_c, alpha)``: every training follower is replayed against its recorded
+   leader from its recorded initial state (:mod:`hil_sim.calib_sim`), and the duration-weighted mean over pairs
+   of the mixed normalised RMSE ``RMSE(gap)/mean(gap) + RMSE(v)/mean(v)`` (plus a collision penalty) is
+   minimised by differential evolution (seeded, vectorised over the population, the population split over
+   worker processes), then polished by L-BFGS-B with a batched central-difference gradient.
+2. ``sigma0`` in closed form: the maximum-likelihood estimate of the one-step residuals
+   ``r = a(k+1) - beta * (v_op(gap(k)) - v(k))`` under ``N(0, sigma0^2 v dt)``:
+   ``sigma0^2 = mean(r^2 / (v dt))`` over training samples with ``v >= v_min``.
+
+Method ``mle``: all five parameters by maximum likelihood of the one-step transitions (``sigma0`` profiled out,
+so the deterministic part minimises ``mean(r^2 / (v dt))``); kept for comparison, it is the "one-step
+regression" that gives a near-zero beta.
+
+Uncertainty: a pairs bootstrap (stratified by source file), each replicate refitted from the full-sample
+optimum by a damped Newton method whose finite-difference stencils for all replicates run in one batched
+replay. Validation: the same replay and one-step statistics on held-out pairs, for the fit and for the paper's
+Table 2 parameters side by side.
+"""
+
+from __future__ import annotations
+
+import inspect
+import math
+import multiprocessing
+import sys
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+from scipy.optimize import differential_evolution, minimize
+from scipy.stats import norm
+
+from sdhl_runtime.config import DriverModel
+from sdhl_runtime.driver_model import acceleration_std, mean_acceleration, one_step_loglik
+from sdhl_runtime.errors import ConfigError
+
+from .calib_data import OneStepSamples, Pair, one_step_samples
+from .calib_sim import TrajectoryBatch
+
+PARAM_NAMES = ("v0", "beta", "s_c", "alpha")
+# Search box of the deterministic part. beta <= 8 1/s keeps the Euler speed update stable (beta * dt < 2 with
+# margin); alpha >= 0 keeps the usual OVM shape (inflection at gap alpha * s_c >= 0).
+DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
+    "v0": (5.0, 60.0),
+    "beta": (0.005, 8.0),
+    "s_c": (0.5, 60.0),
+    "alpha": (0.0, 8.0),
+}
+METHODS = ("de", "mle")
+SIGMA0_ESTIMATORS = ("mle", "coverage90")
+GAP_SCALE_FLOOR = 2.0  # m: floor of a pair's mean gap in the normalised RMSE
+SPEED_SCALE_FLOOR = 1.0  # m/s: floor of a pair's mean speed (pairs that mostly stand still)
+COLLISION_WEIGHT = 10.0  # a mean simulated overlap of 10 % of the mean gap costs as much as 100 % NRMSE
+Z50, Z90 = float(norm.ppf(0.75)), float(norm.ppf(0.95))
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    method: str = "de"
+    holdout: float = 0.25
+    seed: int = 0
+    bootstrap: int = 40
+    workers: int = 1
+    smooth_s: float = 1.0  # Savitzky-Golay window of the follower speed behind the one-step accelerations
+    v_min: float = 1.0  # m/s: samples below are excluded from the likelihood (vanishing variance)
+    sigma0_estimator: str = "mle"
+    popsize: int = 15
+    maxiter: int = 150
+    tol: float = 0.002
+    speed_weight: float = 1.0
+    bounds: dict[str, tuple[float, float]] = field(default_factory=lambda: dict(DEFAULT_BOUNDS))
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError("--method", f"must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if not (math.isfinite(self.holdout) and 0.0 <= self.holdout < 1.0):
+            raise ConfigError("--holdout", f"must be in [0, 1), got {self.holdout}")
+        if self.bootstrap < 0:
+            raise ConfigError("--bootstrap", f"must be >= 0, got {self.bootstrap}")
+        if self.workers < 1:
+            raise ConfigError("--workers", f"must be >= 1, got {self.workers}")
+        if not (math.isfinite(self.smooth_s) and self.smooth_s >= 0):
+            raise ConfigError("--smooth", f"must be >= 0 s, got {self.smooth_s}")
+        if not (math.isfinite(self.v_min) and self.v_min > 0):
+            raise ConfigError("--v-min", f"must be > 0 m/s, got {self.v_min}")
+        if self.sigma0_estimator not in SIGMA0_ESTIMATORS:
+            raise ConfigError("--sigma0", f"must be one of {', '.join(SIGMA0_ESTIMATORS)}, "
+                              f"got {self.sigma0_estimator!r}")
+        if self.popsize < 2 or self.maxiter < 1:
+            raise ConfigError("--maxiter", "need popsize >= 2 and maxiter >= 1")
+        for name in PARAM_NAMES:
+            lo, hi = self.bounds[name]
+            if not lo < hi:
+                raise ConfigError(f"bounds.{name}", f"need lower < upper, got {lo}, {hi}")
+
+
+class ParamSpace:
+    """Maps the unit box (the optimisers' coordinates) to (v0, beta, s_c, alpha)."""
+
+    def __init__(self, bounds: dict[str, tuple[float, float]]) -> None:
+        self.lo = np.array([bounds[n][0] for n in PARAM_NAMES], dtype=float)
+        self.hi = np.array([bounds[n][1] for n in PARAM_NAMES], dtype=float)
+
+    def theta(self, z: np.ndarray) -> np.ndarray:
+        return self.lo + np.asarray(z) * (self.hi - self.lo)
+
+    def z(self, theta: np.ndarray) -> np.ndarray:
+        return (np.asarray(theta) - self.lo) / (self.hi - self.lo)
+
+
+def driver_model(theta: Sequence[float], sigma0: float) -> DriverModel:
+    v0, beta, s_c, alpha = (float(x) for x in theta)
+    return DriverModel(v0=v0, beta=beta, s_c=s_c, alpha=alpha, sigma0=float(sigma0))
+
+
+def _theta_of(model: DriverModel) -> np.ndarray:
+    return np.array([model.v0, model.beta, model.s_c, model.alpha])
+
+
+# --- objectives: per-pair terms, combined as a weighted mean (so a bootstrap is a re-weighting) -------------
+
+
+class TrajectoryTerms:
+    """Per-pair mixed normalised RMSE of the replayed follower (plus the collision penalty)."""
+
+    def __init__(self, pairs: Sequence[Pair], speed_weight: float) -> None:
+        self.batch = TrajectoryBatch(pairs)
+        self.gap_scale = np.array([max(float(p.gap.mean()), GAP_SCALE_FLOOR) for p in pairs])
+        self.speed_scale = np.array([max(float(p.v_follower.mean()), SPEED_SCALE_FLOOR) for p in pairs])
+        self.speed_weight = speed_weight
+        self.weights = np.array([p.n - 1 for p in pairs], dtype=float)  # each step of driving counts once
+
+    def __call__(self, theta: np.ndarray) -> np.ndarray:
+        e = self.batch.errors(theta)
+        return (np.sqrt(e.gap_sq / e.steps) / self.gap_scale
+                + self.speed_weight * np.sqrt(e.speed_sq / e.steps) / self.speed_scale
+                + COLLISION_WEIGHT * e.collision / e.steps / self.gap_scale)
+
+
+class OneStepTerms:
+    """Per-pair mean of r^2 / (v dt): the weighted mean over pairs is the profiled sigma0^2 (method mle)."""
+
+    def __init__(self, samples: OneStepSamples, dt: float) -> None:
+        self.s = samples
+        self.dt = dt
+        self.weights = np.bincount(samples.pair_index, minlength=samples.n_pairs).astype(float)
+        self._safe = np.maximum(self.weights, 1.0)
+
+    def __call__(self, theta: np.ndarray) -> np.ndarray:
+        out = np.empty((theta.shape[0], self.s.n_pairs))
+        for i, th in enumerate(theta):  # one row at a time keeps memory at one sample vector
+            r = self.s.a_next - mean_acceleration(driver_model(th, 0.0), self.s.v, self.s.gap)
+            out[i] = np.bincount(self.s.pair_index, r * r / (self.s.v * self.dt), self.s.n_pairs) / self._safe
+        return out
+
+
+# Worker processes build their own objective once (initializer) and then evaluate slices of populations.
+_WORKER_TERMS: Callable[[np.ndarray], np.ndarray] | None = None
+
+
+def _init_worker(pairs: Sequence[Pair], speed_weight: float) -> None:
+    global _WORKER_TERMS
+    _WORKER_TERMS = TrajectoryTerms(pairs, speed_weight)
+
+
+def _worker_terms(theta: np.ndarray) -> np.ndarray:
+    if _WORKER_TERMS is None:  # pragma: no cover - the pool initializer always runs first
+        raise RuntimeError("worker not initialised")
+    return _WORKER_TERMS(theta)
+
+
+class Objective:
+    """``terms(theta[M, 4]) -> [M, P]`` evaluated in this process or split over a process pool."""
+
+    def __init__(self, terms: TrajectoryTerms | OneStepTerms, space: ParamSpace, workers: int,
+                 pairs: Sequence[Pair] | None = None) -> None:
+        self.terms_local = terms
+        self.weights = terms.weights
+        self.space = space
+        self.n_evals = 0
+        self._pool = None
+        if workers > 1 and isinstance(terms, TrajectoryTerms) and pairs is not None:
+            # spawn, not fork: the parent may run threads (tqdm's monitor), and fork with threads can deadlock.
+            ctx = multiprocessing.get_context("spawn")
+            self._pool = ctx.Pool(workers, initializer=_init_worker, initargs=(list(pairs), terms.speed_weight))
+            self._workers = workers
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+    def terms(self, z: np.ndarray) -> np.ndarray:
+        theta = self.space.theta(np.atleast_2d(z))
+        self.n_evals += theta.shape[0]
+        if self._pool is None or theta.shape[0] < 2 * self._workers:
+            return self.terms_local(theta)
+        chunks = np.array_split(theta, self._workers)
+        return np.concatenate(self._pool.map(_worker_terms, chunks), axis=0)
+
+    def total(self, z: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+        w = self.weights if weights is None else weights
+        return self.terms(z) @ w / w.sum()
+
+    def value_and_grad(self, z: np.ndarray, h: float = 1e-4) -> tuple[float, np.ndarray]:
+        """Value and central-difference gradient from one batched evaluation of 2 * 4 + 1 points."""
+        z = np.clip(z, 0.0, 1.0)
+        plus = np.minimum(z + h * np.eye(4), 1.0)
+        minus = np.maximum(z - h * np.eye(4), 0.0)
+        f = self.total(np.vstack([z[None, :], plus, minus]))
+        step = np.diag(plus) - np.diag(minus)
+        return float(f[0]), (f[1:5] - f[5:9]) / step
+
+
+# --- fitting --------------------------------------------------------------------------------------------
+
+
+def _bar(total: int, desc: str, enabled: bool):  # type: ignore[no-untyped-def]
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, file=sys.stderr, disable=not enabled, leave=True, dynamic_ncols=True)
+
+
+def _de_kwargs(seed: int) -> dict[str, Any]:
+    # scipy >= 1.15 names the generator ``rng``; ``seed`` is its deprecated alias.
+    if "rng" in inspect.signature(differential_evolution).parameters:
+        return {"rng": np.random.default_rng(seed)}
+    return {"seed": seed}
+
+
+def fit_deterministic(objective: Objective, settings: CalibrationSettings) -> dict[str, Any]:
+    """Differential evolution over the unit box, then an L-BFGS-B polish; returns z, value and diagnostics."""
+    bar = _bar(settings.maxiter, "differential evolution", settings.progress)
+
+    def callback(intermediate_result: Any) -> None:
+        bar.update(1)
+        bar.set_postfix(objective=f"{float(intermediate_result.fun):.4f}", refresh=False)
+
+    t0 = time.perf_counter()
+    de = differential_evolution(
+        lambda zt: objective.total(zt.T), [(0.0, 1.0)] * 4, popsize=settings.popsize,
+        maxiter=settings.maxiter, tol=settings.tol, polish=False, vectorized=True, updating="deferred",
+        init="latinhypercube", callback=callback, **_de_kwargs(settings.seed))
+    bar.close()
+    t_de = time.perf_counter() - t0
+    bar = _bar(100, "local polish (L-BFGS-B)", settings.progress)
+    pol = minimize(objective.value_and_grad, de.x, jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * 4,
+                   options={"maxiter": 100}, callback=lambda *_: bar.update(1))
+    bar.close()
+    best_z, best_f = (pol.x, float(pol.fun)) if pol.fun <= de.fun else (de.x, float(de.fun))
+    return {
+        "z": np.clip(best_z, 0.0, 1.0),
+        "objective": best_f,
+        "de": {"objective": float(de.fun), "generations": int(de.nit), "evaluations": int(de.nfev),
+               "converged": bool(de.success), "popsize": settings.popsize * 4, "seconds": round(t_de, 2)},
+        "polish": {"objective": float(pol.fun), "iterations": int(pol.nit), "success": bool(pol.success),
+                   "seconds": round(time.perf_counter() - t0 - t_de, 2)},
+    }
+
+
+def residuals(theta: np.ndarray, samples: OneStepSamples) -> np.ndarray:
+    """One-step residuals a(k+1) - beta * (v_op(gap(k)) - v(k)) of one parameter set."""
+    return samples.a_next - mean_acceleration(driver_model(theta, 0.0), samples.v, samples.gap)
+
+
+def _weighted_quantile(x: np.ndarray, q: float, w: np.ndarray | None = None) -> float:
+    if w is None:
+        return float(np.quantile(x, q))
+    order = np.argsort(x)
+    cw = np.cumsum(w[order])
+    return float(x[order][np.searchsorted(cw, q * cw[-1])])
+
+
+def estimate_sigma0(theta: np.ndarray, samples: OneStepSamples, dt: float, estimator: str = "mle",
+                    pair_weights: np.ndarray | None = None) -> float:
+    """sigma0 from the one-step residuals of the training samples (``pair_weights``: bootstrap counts).
+
+    ``mle``: the Gaussian maximum-likelihood estimate sqrt(mean(r^2 / (v dt))).
+    ``coverage90``: the value that puts 90 % of the standardised residuals inside the model's 90 % interval,
+    a quantile estimator that is robust to the heavy tails of real residuals.
+    """
+    r = residuals(theta, samples)
+    u2 = r * r / (samples.v * dt)
+    w = None if pair_weights is None else pair_weights[samples.pair_index]
+    if estimator == "mle":
+        return float(math.sqrt(np.average(u2, weights=w)))
+    return _weighted_quantile(np.sqrt(u2), 0.90, w) / Z90
+
+
+# --- bootstrap ------------------------------------------------------------------------------------------
+
+
+def _stencil(h: float) -> np.ndarray:
+    eye = np.eye(4)
+    off = [eye[i] + eye[j] for i in range(4) for j in range(i + 1, 4)]
+    return h * np.vstack([np.zeros((1, 4)), eye, -eye, np.array(off)])
+
+
+def batched_newton(objective: Objective, weights: np.ndarray, z0: np.ndarray, iters: int = 10,
+                   h: float = 2e-3, bar: Any = None) -> tuple[np.ndarray, np.ndarray]:
+    """Minimise ``B`` re-weighted objectives at once from ``z0`` (damped Newton, finite differences).
+
+    Every iteration evaluates a 15-point stencil (value, gradient, full Hessian) around each replicate's point
+    and four damped Newton steps, all replicates in one batched call; a replicate stops when no damping
+    improves it. The Hessian's eigenvalues are taken in absolute value (saddle-free Newton) so each step is
+    a descent direction. Points stay ``h`` inside the unit box so the stencils fit. Returns (z, value).
+    """
+    n_rep = weights.shape[0]
+    z = np.tile(np.clip(z0, h, 1 - h), (n_rep, 1))
+    fval = np.full(n_rep, np.inf)
+    active = np.ones(n_rep, dtype=bool)
+    offsets = _stencil(h)
+    pairs_ij = [(i, j) for i in range(4) for j in range(i + 1, 4)]
+    damping = np.array([0.0, 0.1, 1.0, 10.0])
+    wsum = weights.sum(axis=1)
+    for _ in range(iters):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        pts = z[idx][:, None, :] + offsets[None]
+        terms = objective.terms(pts.reshape(-1, 4)).reshape(idx.size, len(offsets), -1)
+        f = np.einsum("bsp,bp->bs", terms, weights[idx]) / wsum[idx, None]
+        f0, fp, fm, fij = f[:, 0], f[:, 1:5], f[:, 5:9], f[:, 9:]
+        fval[idx] = f0
+        grad = (fp - fm) / (2 * h)
+        hess = np.zeros((idx.size, 4, 4))
+        for i in range(4):
+            hess[:, i, i] = (fp[:, i] - 2 * f0 + fm[:, i]) / h**2
+        for c, (i, j) in enumerate(pairs_ij):
+            hess[:, i, j] = hess[:, j, i] = (fij[:, c] - fp[:, i] - fp[:, j] + f0) / h**2
+        lam, vec = np.linalg.eigh(hess)
+        lam = np.abs(lam)
+        scale = np.maximum(lam.mean(axis=1, keepdims=True), 1e-12)
+        lam = np.maximum(lam, 1e-6 * scale)
+        cands = []
+        for mu in damping:
+            coef = np.einsum("bij,bi->bj", vec, grad) / (lam + mu * scale)  # (Q^T g) / (lambda + mu)
+            cands.append(np.clip(z[idx] - np.einsum("bij,bj->bi", vec, coef), h, 1 - h))
+        cand = np.stack(cands, axis=1)  # (b, 4 damping, 4)
+        fc = np.einsum("bsp,bp->bs",
+                       objective.terms(cand.reshape(-1, 4)).reshape(idx.size, len(damping), -1),
+                       weights[idx]) / wsum[idx, None]
+        best = np.argmin(fc, axis=1)
+        fbest = fc[np.arange(idx.size), best]
+        improved = fbest < f0 - 1e-10 * np.maximum(np.abs(f0), 1.0)
+        moved = cand[np.arange(idx.size), best]
+        small = np.abs(moved - z[idx]).max(axis=1) < 1e-5
+        z[idx[improved]] = moved[improved]
+        fval[idx[improved]] = fbest[improved]
+        active[idx[~improved | small]] = False
+        if bar is not None:
+            bar.update(1)
+    return z, fval
+
+
+def _bootstrap_counts(groups: Sequence[int], n_rep: int, rng: np.random.Generator) -> np.ndarray:
+    """Pair multiplicities of ``n_rep`` resamples with replacement, stratified by group (source file)."""
+    groups_a = np.asarray(groups)
+    counts = np.zeros((n_rep, len(groups_a)))
+    for g in np.unique(groups_a):
+        members = np.flatnonzero(groups_a == g)
+        for b in range(n_rep):
+            counts[b] += np.bincount(rng.choice(members, members.size), minlength=len(groups_a))
+    return counts
+
+
+# --- validation ---------------------------------------------------------------------------------------------
+
+
+def evaluate_model(model: DriverModel, pairs: Sequence[Pair], smooth_s: float, v_min: float,
+                   batch: TrajectoryBatch | None = None) -> dict[str, Any]:
+    """Replay and one-step statistics of a driver model on pairs: what the validation table reports."""
+    batch = batch or TrajectoryBatch(pairs)
+    dt = pairs[0].dt
+    e = batch.errors(_theta_of(model)[None, :])
+    steps = e.steps.sum()
+    samples = one_step_samples(pairs, smooth_s, v_min)
+    loglik = one_step_loglik(model, samples.v, samples.gap, samples.a_next, dt)
+    r = samples.a_next - mean_acceleration(model, samples.v, samples.gap)
+    z = np.abs(r) / acceleration_std(model, samples.v, dt)
+    per_pair_gap = np.sqrt(e.gap_sq[0] / e.steps)
+    return {
+        "gap_rmse": float(math.sqrt(e.gap_sq.sum() / steps)),
+        "speed_rmse": float(math.sqrt(e.speed_sq.sum() / steps)),
+        "gap_rmse_pair_median": float(np.median(per_pair_gap)),
+        "nll_per_step": float(-loglik.mean()),
+        "coverage50": float(np.mean(z <= Z50)),
+        "coverage90": float(np.mean(z <= Z90)),
+        "pairs": len(pairs),
+        "steps": int(steps),
+        "likelihood_samples": int(samples.v.size),
+        "excluded_low_speed": float(1.0 - samples.v.size / max(samples.n_total, 1)),
+        "pairs_with_collision": int((e.collision[0] > 0).sum()),
+        "_per_pair_gap_rmse": per_pair_gap,
+    }
+
+
+def compare_on(pairs: Sequence[Pair], fitted: DriverModel, paper: DriverModel, smooth_s: float,
+               v_min: float) -> dict[str, Any]:
+    batch = TrajectoryBatch(pairs)
+    out = {"fitted": evaluate_model(fitted, pairs, smooth_s, v_min, batch),
+           "paper": evaluate_model(paper, pairs, smooth_s, v_min, batch)}
+    better = out["fitted"].pop("_per_pair_gap_rmse") < out["paper"].pop("_per_pair_gap_rmse")
+    out["pairs_fitted_better_gap"] = int(better.sum())
+    return out
+
+
+# --- the pipeline ---------------------------------------------------------------------------------------
+
+
+def split_pairs(pairs: Sequence[Pair], holdout: float, seed: int) -> tuple[list[Pair], list[Pair]]:
+    """Train/validation split by pair, stratified by source file, seeded.
+
+    Each file gives ``round(holdout * n)`` pairs (at least one when ``holdout > 0`` and the file has two or more)
+    to validation and keeps at least one for training.
+    """
+    rng = np.random.default_rng(seed)
+    by_source: OrderedDict[str, list[Pair]] = OrderedDict()
+    for p in pairs:
+        by_source.setdefault(p.source, []).append(p)
+    val_ids: set[int] = set()
+    for group in by_source.values():
+        n_val = 0 if holdout == 0 or len(group) < 2 else min(max(int(round(holdout * len(group))), 1),
+                                                               len(group) - 1)
+        for i in rng.permutation(len(group))[:n_val]:
+            val_ids.add(group[i].pair_id)
+    return [p for p in pairs if p.pair_id not in val_ids], [p for p in pairs if p.pair_id in val_ids]
+
+
+@dataclass
+class CalibrationResult:
+    driver: DriverModel
+    ci95: dict[str, list[float]]
+    fit: dict[str, Any]
+    validation: dict[str, Any] | None
+    train: list[Pair]
+    validation_pairs: list[Pair]
+    bootstrap_samples: np.ndarray  # (B, 5): v0, beta, s_c, alpha, sigma0
+
+    def to_json(self) -> dict[str, Any]:
+        d = self.driver
+        return {
+            "driver": {"v0": d.v0, "beta": d.beta, "s_c": d.s_c, "alpha": d.alpha, "sigma0": d.sigma0},
+            "ci95": self.ci95,
+            "fit": self.fit,
+            "validation": self.validation,
+        }
+
+
+def calibrate(pairs: Sequence[Pair], settings: CalibrationSettings,
+              data_paths: Sequence[str | Path] = ()) -> CalibrationResult:
+    """Fit, bootstrap and validate the driver model on ``pairs`` (see the module docstring)."""
+    t_start = time.perf_counter()
+    if len(pairs) < 1:
+        raise ConfigError("--data", "no pairs to calibrate on")
+    dt = pairs[0].dt
+    train, val = split_pairs(pairs, settings.holdout, settings.seed)
+    space = ParamSpace(settings.bounds)
+    samples = one_step_samples(train, settings.smooth_s, settings.v_min)
+    if samples.v.size < 10:
+        raise ConfigError("--v-min", f"only {samples.v.size} training samples at v >= {settings.v_min} m/s")
+    if settings.method == "de":
+        terms: TrajectoryTerms | OneStepTerms = TrajectoryTerms(train, settings.speed_weight)
+        objective_text = ("duration-weighted mean over training pairs of RMSE(gap)/mean(gap) + "
+                          f"{settings.speed_weight:g} * RMSE(v)/mean(v) of the replayed follower "
+                          f"(+ {COLLISION_WEIGHT:g} * mean overlap/mean(gap) if the simulated gap < 0)")
+    else:
+        terms = OneStepTerms(samples, dt)
+        objective_text = "one-step profiled likelihood: mean over training samples of r^2 / (v dt) (= sigma0^2)"
+    objective = Objective(terms, space, settings.workers, train)
+    try:
+        det = fit_deterministic(objective, settings)
+        theta = space.theta(det["z"])
+        sigma0 = estimate_sigma0(theta, samples, dt, settings.sigma0_estimator)
+        t_fit = time.perf_counter() - t_start
+        boot = np.empty((0, 5))
+        n_boot_refits = 0
+        if settings.bootstrap > 0 and len(train) >= 2:
+            rng = np.random.default_rng(settings.seed + 1)
+            sources = {s: i for i, s in enumerate(dict.fromkeys(p.source for p in train))}
+            counts = _bootstrap_counts([sources[p.source] for p in train], settings.bootstrap, rng)
+            bar = _bar(10, f"bootstrap ({settings.bootstrap} resamples, batched refits)", settings.progress)
+            zb, _ = batched_newton(objective, counts * objective.weights[None, :], det["z"], iters=10, bar=bar)
+            bar.close()
+            theta_b = space.theta(zb)
+            sig_b = np.array([estimate_sigma0(tb, samples, dt, settings.sigma0_estimator, c)
+                              for tb, c in zip(theta_b, counts)])
+            boot = np.column_stack([theta_b, sig_b])
+            n_boot_refits = len(boot)
+    finally:
+        objective.close()
+    model = driver_model(theta, sigma0)
+    names = PARAM_NAMES + ("sigma0",)
+    ci95 = {n: [float(np.percentile(boot[:, i], 2.5)), float(np.percentile(boot[:, i], 97.5))]
+            for i, n in enumerate(names)} if len(boot) else {}
+    at_bound = [n for i, n in enumerate(PARAM_NAMES) if min(det["z"][i], 1 - det["z"][i]) < 1e-3]
+    train_stats = evaluate_model(model, train, settings.smooth_s, settings.v_min)
+    train_stats.pop("_per_pair_gap_rmse")
+    validation = None
+    if val:
+        validation = {"pairs": [p.pair_id for p in val], **compare_on(val, model, DriverModel(), settings.smooth_s,
+                                                                         settings.v_min)}
+        if len({p.source for p in val}) > 1:
+            validation["by_source"] = {
+                Path(src).name: compare_on([p for p in val if p.source == src], model, DriverModel(),
+                                           settings.smooth_s, settings.v_min)
+                for src in dict.fromkeys(p.source for p in val)}
+    sources_count: OrderedDict[str, int] = OrderedDict()
+    for p in pairs:
+        sources_count[Path(p.source).name] = sources_count.get(Path(p.source).name, 0) + 1
+    fit = {
+        "data": [str(x) for x in data_paths] or sorted({p.source for p in pairs}),
+        "sources": dict(sources_count),
+        "pairs": {"train": [p.pair_id for p in train], "validation": [p.pair_id for p in val]},
+        "method": settings.method,
+        "objective": {"definition": objective_text, "value": det["objective"]},
+        "sigma0_estimator": settings.sigma0_estimator,
+        "dt": round(dt, 9),
+        "smoothing": {"filter": "Savitzky-Golay, quadratic, centred", "window_s": settings.smooth_s,
+                      "applies_to": "follower speed behind the one-step accelerations a(k+1) = dv~/dt"},
+        "v_min_likelihood": settings.v_min,
+        "holdout": settings.holdout,
+        "seed": settings.seed,
+        "bounds": {n: list(settings.bounds[n]) for n in PARAM_NAMES},
+        "at_bound": at_bound,
+        "optimizer": {"de": det["de"], "polish": det["polish"]},
+        "bootstrap": {"resamples": n_boot_refits, "stratified_by": "source file",
+                      "refit": "damped Newton from the full-sample optimum, batched finite differences",
+                      "std": {n: float(boot[:, i].std(ddof=1)) for i, n in enumerate(names)} if len(boot) > 1
+                      else {}},
+        "train": train_stats,
+        "workers": settings.workers,
+        "runtime_s": {"fit": round(t_fit, 1), "total": round(time.perf_counter() - t_start, 1)},
+    }
+    return CalibrationResult(model, ci95, fit, validation, train, val, boot)
