@@ -1,0 +1,318 @@
+"""The controller node of one follower: frames in, one command per completed step out.
+
+A plain object with time injected, so it runs without a bus and tests drive time explicitly:
+
+    node = ControllerNode(follower_index=k)
+    node.on_frame(msg, now_ns)        # decode, E2E and freshness bookkeeping, counted rejections
+    frames = node.tick(now_ns)        # one control step: AccelCommand_k, ControllerStatus_k, VehiclePlan_k
+
+Ages come from the injected monotonic ``now_ns`` of ``on_frame`` (never the frame's own timestamp): a signal
+group is *stale* after ``stale_periods`` control periods and *lost* after ``lost_periods``.
+
+Modes (DESIGN.md, "CAN"):
+
+* ``SDHL`` -- leader, predecessor and ego data fresh: the compiled SMPC step.
+* ``ACC`` -- leader or predecessor data stale: own-radar constant-time-gap ACC with a larger gap.
+* ``STOP`` -- ego sensors stale, or the solver failed ``stop_after_failures`` steps in a row: controlled stop.
+  A stop caused by the solver is held until it has solved ``recover_after_successes`` steps in a row.
+
+The status frame carries the mode and the reason as fault flags; every mode change is recorded.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import can
+
+import can_dbc
+from can_dbc import (
+    AccelCommand,
+    ControllerStatus,
+    EgoRangeRate,
+    EgoSensors,
+    Fault,
+    LeaderPosition,
+    LeaderRadar,
+    LeaderState,
+    Mode,
+    VehiclePlan,
+    VehiclePosition,
+    VehicleState,
+)
+
+from .config import SdhlConfig
+from .errors import FrameError
+from .fallback import AccLaw, ControlledStop
+from .solver import DEFAULT_BUILD_DIR, Controller, StepResult
+from .state import ControllerInput
+
+_SOLVE_TIME_MAX_US = 1_000_000
+
+
+@dataclass(frozen=True)
+class NodeTiming:
+    period_ns: int = 100_000_000  # the control step, dt
+    stale_periods: int = 3
+    lost_periods: int = 10
+
+
+@dataclass
+class _Latest:
+    """The last accepted value of one message and when it arrived (injected clock)."""
+
+    message: object = None
+    at_ns: int | None = None
+
+
+@dataclass
+class ModeChange:
+    at_ns: int
+    old: Mode
+    new: Mode
+    faults: Fault
+
+
+@dataclass
+class NodeStats:
+    received: int = 0
+    accepted: int = 0
+    ignored: int = 0  # valid frames this node does not use (other followers' traffic, its own output)
+    rejected: Counter = field(default_factory=Counter)
+    steps: int = 0
+    solver_failures: int = 0
+    compute_ns: list[int] = field(default_factory=list)
+
+
+class ControllerNode:
+    """Follower ``follower_index``'s controller on the CAN bus (SDHL or baseline MPC, ACC and stop fallbacks)."""
+
+    def __init__(
+        self,
+        follower_index: int,
+        config: SdhlConfig | None = None,
+        build_dir: Path | str = DEFAULT_BUILD_DIR,
+        controller: Controller | None = None,
+        timing: NodeTiming | None = None,
+        acc: AccLaw | None = None,
+        stop: ControlledStop | None = None,
+        stop_after_failures: int = 3,
+        recover_after_successes: int = 10,
+        counter_max_delta: int = 3,
+        cpu_clock: Callable[[], int] = time.perf_counter_ns,
+    ) -> None:
+        if not 1 <= follower_index <= can_dbc.MAX_FOLLOWERS:
+            raise FrameError("out_of_range", f"follower_index {follower_index} not in 1..{can_dbc.MAX_FOLLOWERS}")
+        self.k = follower_index
+        self.controller = controller or Controller(config or SdhlConfig(), build_dir=build_dir)
+        self.config = self.controller.config
+        self.timing = timing or NodeTiming(period_ns=round(self.config.vehicle.dt * 1e9))
+        self.acc = acc or AccLaw()
+        self.stop = stop or ControlledStop()
+        self.stop_after_failures = stop_after_failures
+        self.recover_after_successes = recover_after_successes
+        self.cpu_clock = cpu_clock
+        self.encoder = can_dbc.Encoder()
+        self.monitor = can_dbc.CounterMonitor(max_delta=counter_max_delta)
+        self.stats = NodeStats()
+        self.mode = Mode.SDHL
+        self.faults = Fault.NONE
+        self.mode_changes: list[ModeChange] = []
+        self.last_result: StepResult | None = None
+        self.last_command: float = 0.0
+        self._consecutive_failures = 0
+        self._consecutive_successes = 0
+        self._solver_stop = False
+        self._rejected_since_status = False
+        # which (type, index) this node listens to, and where each is kept
+        pred = self.k - 1
+        self._latest: dict[tuple[type, int | None], _Latest] = {}
+        wanted: list[tuple[type, int | None]] = [
+            (LeaderState, None), (LeaderRadar, None), (LeaderPosition, None),
+            (EgoSensors, self.k), (EgoRangeRate, self.k), (VehiclePosition, self.k),
+        ]
+        if pred >= 1:
+            wanted += [(VehicleState, pred), (VehiclePosition, pred), (VehiclePlan, pred)]
+        for key in wanted:
+            self._latest[key] = _Latest()
+        self._groups: dict[str, tuple[tuple[type, int | None], ...]] = {
+            "leader": ((LeaderState, None), (LeaderRadar, None), (LeaderPosition, None)),
+            "predecessor": ((VehicleState, pred), (VehiclePosition, pred)) if pred >= 1 else (),
+            "ego": ((EgoSensors, self.k), (EgoRangeRate, self.k), (VehiclePosition, self.k)),
+        }
+        self._ids_by_group = {
+            g: tuple(can_dbc.frame_id(t, i) for t, i in keys) for g, keys in self._groups.items()
+        }
+        self._lost_groups: set[str] = set()
+
+    # -- receive ----------------------------------------------------------------------------------------------
+
+    def _reject(self, reason: str) -> None:
+        self.stats.rejected[reason] += 1
+        self._rejected_since_status = True
+
+    def on_frame(self, msg: can.Message, now_ns: int) -> None:
+        """Take one received frame. Never raises for any frame content: each is accepted, ignored or counted."""
+        self.stats.received += 1
+        try:
+            decoded = can_dbc.decode(msg)
+        except FrameError as exc:
+            self._reject(exc.reason)
+            return
+        except Exception:  # noqa: BLE001 - a decoder bug must not stop the controller; it is counted
+            self._reject("decode_error")
+            return
+        message = decoded.message
+        key = (type(message), getattr(message, "index", None))
+        slot = self._latest.get(key)
+        if slot is None:
+            self.stats.ignored += 1
+            return
+        problem = self.monitor.check(decoded.frame_id, decoded.counter)
+        if problem is not None:
+            self._reject(problem)
+            return
+        slot.message = message
+        slot.at_ns = now_ns
+        self.stats.accepted += 1
+
+    # -- freshness --------------------------------------------------------------------------------------------
+
+    def _age_periods(self, key: tuple[type, int | None], now_ns: int) -> float:
+        at = self._latest[key].at_ns
+        return float("inf") if at is None else (now_ns - at) / self.timing.period_ns
+
+    def _group_state(self, group: str, now_ns: int) -> str:
+        """'fresh', 'stale' or 'lost' for a signal group (the worst of its messages)."""
+        keys = self._groups[group]
+        if not keys:
+            return "fresh"
+        worst = max(self._age_periods(k, now_ns) for k in keys)
+        if worst > self.timing.lost_periods:
+            state = "lost"
+        elif worst > self.timing.stale_periods:
+            state = "stale"
+        else:
+            state = "fresh"
+        if state == "lost" and group not in self._lost_groups:
+            # a 4-bit counter cannot span an outage: the first frame after it starts a fresh count
+            for fid in self._ids_by_group[group]:
+                self.monitor.reset(fid)
+            self._lost_groups.add(group)
+        elif state != "lost":
+            self._lost_groups.discard(group)
+        return state
+
+    # -- the step ---------------------------------------------------------------------------------------------
+
+    def _state(self) -> ControllerInput:
+        L = self._latest
+        ls: LeaderState = L[(LeaderState, None)].message  # type: ignore[assignment]
+        lr: LeaderRadar = L[(LeaderRadar, None)].message  # type: ignore[assignment]
+        lp: LeaderPosition = L[(LeaderPosition, None)].message  # type: ignore[assignment]
+        ego: EgoSensors = L[(EgoSensors, self.k)].message  # type: ignore[assignment]
+        own: VehiclePosition = L[(VehiclePosition, self.k)].message  # type: ignore[assignment]
+        length = self.config.vehicle.vehicle_length
+        if self.k == 1:
+            return ControllerInput(1, ego.speed, ego.accel, ls.speed, ls.accel, ego.radar_gap, lr.radar_gap,
+                                   lr.radar_range_rate, ls.speed, ls.accel, ego.radar_gap)
+        ps: VehicleState = L[(VehicleState, self.k - 1)].message  # type: ignore[assignment]
+        plan_slot = L[(VehiclePlan, self.k - 1)]
+        plan: tuple[float, ...] = ()
+        if plan_slot.message is not None and plan_slot.at_ns is not None and self._plan_fresh:
+            plan = plan_slot.message.accels  # type: ignore[attr-defined]
+        gap_to_leader = lp.position - length - own.position
+        return ControllerInput(self.k, ego.speed, ego.accel, ls.speed, ls.accel, max(gap_to_leader, 0.0),
+                               lr.radar_gap, lr.radar_range_rate, ps.speed, ps.accel, ego.radar_gap, plan)
+
+    def tick(self, now_ns: int) -> list[can.Message]:
+        """One control step at ``now_ns``: returns the command, status and plan frames to send."""
+        t0 = self.cpu_clock()
+        leader = self._group_state("leader", now_ns)
+        pred = self._group_state("predecessor", now_ns)
+        ego = self._group_state("ego", now_ns)
+        self._plan_fresh = (self.k > 1 and self._age_periods((VehiclePlan, self.k - 1), now_ns)
+                            <= self.timing.stale_periods)
+        faults = Fault.NONE
+        if leader != "fresh":
+            faults |= Fault.LEADER_LOST
+        if pred != "fresh":
+            faults |= Fault.PREDECESSOR_LOST
+        if ego != "fresh":
+            faults |= Fault.EGO_LOST
+        vmin, vmax = self.config.vehicle.a_min, self.config.vehicle.a_max
+        plan: tuple[float, ...] = ()
+        result: StepResult | None = None
+        ego_msg = self._latest[(EgoSensors, self.k)].message
+        rr_msg = self._latest[(EgoRangeRate, self.k)].message
+        if ego != "fresh" or ego_msg is None or rr_msg is None:
+            mode = Mode.STOP
+            speed = ego_msg.speed if ego_msg is not None else float("nan")  # type: ignore[attr-defined]
+            command = self.stop.command(speed, vmin, vmax)
+        elif leader != "fresh" or pred != "fresh":
+            mode = Mode.ACC
+            command = self.acc.command(ego_msg.speed, ego_msg.radar_gap, rr_msg.radar_range_rate, vmin, vmax)
+        else:
+            try:
+                state = self._state().validate()
+            except Exception:  # noqa: BLE001 - implausible combination of values: treat as a solver fault
+                result = None
+                ok = False
+            else:
+                result = self.controller.step(state)
+                ok = result.ok
+            if ok:
+                self._consecutive_failures = 0
+                self._consecutive_successes += 1
+            else:
+                self.stats.solver_failures += 1
+                self._consecutive_failures += 1
+                self._consecutive_successes = 0
+                faults |= Fault.SOLVER_FAULT
+            if self._consecutive_failures >= self.stop_after_failures:
+                self._solver_stop = True
+            elif self._solver_stop and self._consecutive_successes >= self.recover_after_successes:
+                self._solver_stop = False
+            if self._solver_stop:
+                mode = Mode.STOP
+                faults |= Fault.SOLVER_FAULT
+                command = self.stop.command(ego_msg.speed, vmin, vmax)
+            elif ok and result is not None:
+                mode = Mode.SDHL
+                command = result.u0
+                plan = result.U[:can_dbc.PLAN_LENGTH]
+            else:
+                # one failed step: the solver's own fallback (own-radar ACC), said in the status
+                mode = Mode.ACC
+                command = result.u0 if result is not None else self.acc.command(
+                    ego_msg.speed, ego_msg.radar_gap, rr_msg.radar_range_rate, vmin, vmax)
+        command = min(max(command, vmin), vmax)  # a controller never emits a command outside its bounds
+        self.last_result = result
+        self.last_command = command
+        if self._rejected_since_status:
+            faults |= Fault.FRAME_REJECTED
+            self._rejected_since_status = False
+        if mode != self.mode:
+            self.mode_changes.append(ModeChange(now_ns, self.mode, mode, faults))
+            self.mode = mode
+        self.faults = faults
+        compute_ns = self.cpu_clock() - t0
+        self.stats.steps += 1
+        self.stats.compute_ns.append(compute_ns)
+        solve_us = min(int(compute_ns // 1000), _SOLVE_TIME_MAX_US)
+        enc = self.encoder
+        return [
+            enc.encode(AccelCommand(self.k, round(command, 2), mode)),
+            enc.encode(ControllerStatus(self.k, mode, faults, solve_us)),
+            enc.encode(VehiclePlan(self.k, tuple(min(max(round(a / 0.05) * 0.05, -10.0), 10.0) for a in plan))),
+        ]
+
+    _plan_fresh = False
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        return dict(self.stats.rejected)

@@ -1,0 +1,14 @@
+#!/usr/bin/env bash
+# The README's test command: set up .venv (idempotent), build the solvers, run the suite on the host, then the
+# SocketCAN suite on a real vcan0 (inside a QEMU microVM when this kernel has no CAN).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if [ ! -x .venv/bin/python ]; then
+  python3 -m venv .venv
+fi
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
+.venv/bin/sdhl generate
+.venv/bin/python -m pytest -q -m "not vcan" "$@"
+if [ -x tests/vcan/run_in_vm.sh ]; then
+  tests/vcan/run_in_vm.sh .venv/bin/python -m pytest -q -m vcan -p no:cacheprovider
+fi
