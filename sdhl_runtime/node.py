@@ -192,9 +192,9 @@ class ControllerNode:
         if not keys:
             return "fresh"
         worst = max(self._age_periods(k, now_ns) for k in keys)
-        if worst > self.timing.lost_periods:
+        if worst >= self.timing.lost_periods:
             state = "lost"
-        elif worst > self.timing.stale_periods:
+        elif worst >= self.timing.stale_periods:
             state = "stale"
         else:
             state = "fresh"
@@ -236,7 +236,7 @@ class ControllerNode:
         pred = self._group_state("predecessor", now_ns)
         ego = self._group_state("ego", now_ns)
         self._plan_fresh = (self.k > 1 and self._age_periods((VehiclePlan, self.k - 1), now_ns)
-                            <= self.timing.stale_periods)
+                            < self.timing.stale_periods)
         faults = Fault.NONE
         if leader != "fresh":
             faults |= Fault.LEADER_LOST
@@ -308,7 +308,7 @@ class ControllerNode:
         return [
             enc.encode(AccelCommand(self.k, round(command, 2), mode)),
             enc.encode(ControllerStatus(self.k, mode, faults, solve_us)),
-            enc.encode(VehiclePlan(self.k, tuple(min(max(round(a / 0.05) * 0.05, -10.0), 10.0) for a in plan))),
+            enc.encode(VehiclePlan(self.k, tuple(plan))),
         ]
 
     _plan_fresh = False

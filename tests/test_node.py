@@ -1,0 +1,261 @@
+"""The controller node without a bus: injected time, E2E and freshness, modes, counted rejections, runners."""
+
+from __future__ import annotations
+
+import random
+
+import can
+import pytest
+
+import can_dbc
+from can_dbc import (
+    AccelCommand,
+    ControllerStatus,
+    EgoRangeRate,
+    EgoSensors,
+    Fault,
+    LeaderPosition,
+    LeaderRadar,
+    LeaderState,
+    Mode,
+    VehiclePlan,
+    VehiclePosition,
+    VehicleState,
+)
+from sdhl_runtime import ControllerNode
+from sdhl_runtime.config import SdhlConfig
+from sdhl_runtime.runner import RealtimeRunner
+
+from _solvers import ensure
+
+PERIOD = 100_000_000
+
+
+@pytest.fixture(scope="module")
+def build_dir():
+    return ensure(SdhlConfig())
+
+
+class Platoon:
+    """Frames of a steady platoon at 17 m/s, with an encoder per sender so counters roll as on a real bus."""
+
+    def __init__(self, k: int = 2) -> None:
+        self.k = k
+        self.enc = can_dbc.Encoder()
+        self.v = 17.0
+
+    def leader(self) -> list[can.Message]:
+        e = self.enc
+        return [e.encode(LeaderState(self.v, 0.0)), e.encode(LeaderRadar(19.42, 0.0)),
+                e.encode(LeaderPosition(1000.0))]
+
+    def predecessor(self) -> list[can.Message]:
+        e, p = self.enc, self.k - 1
+        if p < 1:
+            return []
+        return [e.encode(VehicleState(p, self.v, 0.0)), e.encode(VehiclePosition(p, 1000.0 - 19.5 * p)),
+                e.encode(VehiclePlan(p, (0.0, 0.0)))]
+
+    def ego(self, gap: float = 15.0) -> list[can.Message]:
+        e, k = self.enc, self.k
+        return [e.encode(EgoSensors(k, self.v, 0.0, gap)), e.encode(EgoRangeRate(k, 0.0)),
+                e.encode(VehiclePosition(k, 1000.0 - 19.5 * k))]
+
+    def all(self) -> list[can.Message]:
+        return self.leader() + self.predecessor() + self.ego()
+
+
+def feed(node: ControllerNode, frames: list[can.Message], now: int) -> None:
+    for f in frames:
+        node.on_frame(f, now)
+
+
+def outputs(frames: list[can.Message]) -> dict[type, object]:
+    return {type(d.message): d.message for d in map(can_dbc.decode, frames)}
+
+
+def test_steady_platoon_runs_sdhl_and_broadcasts_plan(build_dir):
+    node = ControllerNode(follower_index=2, build_dir=build_dir)
+    p = Platoon(2)
+    for n in range(5):
+        feed(node, p.all(), n * PERIOD)
+        out = outputs(node.tick(n * PERIOD))
+    cmd, status, plan = out[AccelCommand], out[ControllerStatus], out[VehiclePlan]
+    assert cmd.mode == Mode.SDHL and status.mode == Mode.SDHL and status.faults == Fault.NONE
+    assert abs(cmd.accel) < 0.05  # equilibrium: (almost) nothing to do
+    assert len(plan.accels) == can_dbc.PLAN_LENGTH
+    assert node.stats.rejected == {} and node.stats.accepted == 5 * 9
+
+
+def test_leader_loss_switches_to_acc_within_three_periods_and_back(build_dir):
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    p = Platoon(1)
+    n = 0
+    for n in range(10):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    last_leader = n
+    switched = None
+    for n in range(10, 30):  # the leader falls silent; ego sensors keep coming
+        feed(node, p.ego(), n * PERIOD)
+        out = outputs(node.tick(n * PERIOD))
+        if out[AccelCommand].mode == Mode.ACC and switched is None:
+            switched = n
+            assert out[ControllerStatus].faults & Fault.LEADER_LOST
+    assert switched is not None and switched - last_leader <= 3
+    for n in range(30, 33):
+        feed(node, p.all(), n * PERIOD)  # it returns, after an outage longer than 'lost': counters re-sync
+        out = outputs(node.tick(n * PERIOD))
+    assert out[AccelCommand].mode == Mode.SDHL
+    assert node.stats.rejected.get("counter_jump", 0) == 0
+    assert [(c.old, c.new) for c in node.mode_changes] == [(Mode.SDHL, Mode.ACC), (Mode.ACC, Mode.SDHL)]
+
+
+def test_ego_sensor_loss_commands_a_controlled_stop(build_dir):
+    node = ControllerNode(follower_index=2, build_dir=build_dir)
+    p = Platoon(2)
+    for n in range(5):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    for n in range(5, 12):
+        feed(node, p.leader() + p.predecessor(), n * PERIOD)
+        out = outputs(node.tick(n * PERIOD))
+    assert out[AccelCommand].mode == Mode.STOP
+    assert out[ControllerStatus].faults & Fault.EGO_LOST
+    assert out[AccelCommand].accel == pytest.approx(node.stop.decel)
+
+
+def test_solver_failures_fall_back_then_stop_then_recover(build_dir):
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    p = Platoon(1)
+    real_step = node.controller._step
+    n = 0
+
+    def run(steps: int) -> list[dict]:
+        nonlocal n
+        seen = []
+        for _ in range(steps):
+            feed(node, p.all(), n * PERIOD)
+            seen.append(outputs(node.tick(n * PERIOD)))
+            n += 1
+        return seen
+
+    run(3)
+    node.controller._step = lambda *a: 2  # noqa: SLF001 - injected numerical failure
+    first, second, third = run(3)
+    assert first[AccelCommand].mode == Mode.ACC and first[ControllerStatus].faults & Fault.SOLVER_FAULT
+    assert third[AccelCommand].mode == Mode.STOP
+    node.controller._step = real_step
+    after = run(node.recover_after_successes + 1)
+    assert after[0][AccelCommand].mode == Mode.STOP  # held until the solver has proven itself again
+    assert after[-1][AccelCommand].mode == Mode.SDHL
+    for out in first, second, third, *after:
+        assert -5.0 <= out[AccelCommand].accel <= 3.0
+
+
+def test_replayed_and_corrupted_frames_are_counted_not_used(build_dir):
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    p = Platoon(1)
+    frames = p.all()
+    feed(node, frames, 0)
+    feed(node, frames, PERIOD // 2)  # the same frames again: repeated counters
+    bad = can.Message(arbitration_id=frames[0].arbitration_id, data=bytes([frames[0].data[0] ^ 1]) +
+                      bytes(frames[0].data[1:]), is_extended_id=False)
+    node.on_frame(bad, PERIOD // 2)
+    assert node.stats.rejected["repeated_counter"] == len(frames)
+    assert node.stats.rejected["bad_crc"] == 1
+    out = outputs(node.tick(PERIOD))
+    assert out[ControllerStatus].faults & Fault.FRAME_REJECTED
+
+
+def test_ten_thousand_random_frames_never_raise_and_are_all_accounted(build_dir):
+    node = ControllerNode(follower_index=2, build_dir=build_dir)
+    p = Platoon(2)
+    rnd = random.Random(7)
+    valid = [f for _ in range(40) for f in p.all()]
+    ids = list(can_dbc.frame_ids())
+    for i in range(10_000):
+        kind = rnd.random()
+        if kind < 0.25:
+            msg = rnd.choice(valid)  # replays: accepted once, then repeated or jumping counters
+        elif kind < 0.5:
+            f = rnd.choice(valid)
+            data = bytearray(f.data)
+            data[rnd.randrange(8)] ^= 1 << rnd.randrange(8)
+            msg = can.Message(arbitration_id=f.arbitration_id, data=data, is_extended_id=False)
+        elif kind < 0.75:
+            n = rnd.randrange(0, 9)
+            msg = can.Message(arbitration_id=rnd.choice(ids), data=bytes(rnd.randrange(256) for _ in range(n)),
+                              is_extended_id=False)
+        else:
+            ext = rnd.random() < 0.1
+            msg = can.Message(arbitration_id=rnd.randrange(1 << (29 if ext else 11)), is_extended_id=ext,
+                              is_remote_frame=rnd.random() < 0.05, data=bytes(rnd.randrange(256) for _ in range(8)))
+        node.on_frame(msg, i * 1000)
+        if i % 100 == 0:
+            for out in node.tick(i * 1000):
+                d = can_dbc.decode(out)
+                if isinstance(d.message, AccelCommand):
+                    assert -5.0 <= d.message.accel <= 3.0
+    st = node.stats
+    assert st.received == 10_000
+    assert st.accepted + st.ignored + sum(st.rejected.values()) == st.received
+    assert set(st.rejected) <= set(can_dbc.REJECT_REASONS)
+
+
+class FakeClockBus(can.BusABC):
+    """A bus whose recv advances an injected clock instead of waiting, delivering scripted frames."""
+
+    def __init__(self, clock: list[int], frames_at: dict[int, list[can.Message]], step_cost_ns: int) -> None:
+        self.clock = clock
+        self.frames_at = frames_at
+        self.sent: list[tuple[int, can.Message]] = []
+        self.step_cost_ns = step_cost_ns
+        self._protocol = can.CanProtocol.CAN_20
+        self.channel_info = "fake"
+
+    def recv(self, timeout=None):
+        due = sorted(t for t in self.frames_at if t <= self.clock[0])
+        for t in due:
+            if self.frames_at[t]:
+                return self.frames_at[t].pop(0)
+            del self.frames_at[t]
+        self.clock[0] += int((timeout or 0) * 1e9)
+        return None
+
+    def _recv_internal(self, timeout):  # pragma: no cover - recv is overridden
+        return None, False
+
+    def send(self, msg, timeout=None):
+        self.sent.append((self.clock[0], msg))
+
+
+def test_realtime_runner_uses_absolute_deadlines_and_counts_misses(build_dir):
+    clock = [0]
+    p = Platoon(1)
+    frames_at = {n * PERIOD - PERIOD // 2: p.all() for n in range(1, 8)}
+    bus = FakeClockBus(clock, frames_at, 0)
+    costs = iter([1_000_000] * 3 + [150_000_000] + [1_000_000] * 10)  # the 4th step overruns its period
+
+    def cpu() -> int:
+        return clock[0]
+
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+
+    real_tick = node.tick
+
+    def slow_tick(now):
+        out = real_tick(now)
+        clock[0] += next(costs)
+        return out
+
+    node.tick = slow_tick
+    runner = RealtimeRunner(node, bus, period_ns=PERIOD, budget_ns=10_000_000, clock=cpu)
+    stats = runner.run(7)
+    send_times = [t for t, m in bus.sent if can_dbc.decode(m).name.startswith("AccelCommand")]
+    assert len(send_times) == 7
+    # the overrunning step, and the next one, whose deadline passed while the overrun was still computing
+    assert stats.deadline_misses == 2
+    # absolute deadlines: after the overrun, the runner catches up instead of drifting by 150 ms
+    assert send_times[-1] - 6 * PERIOD < PERIOD
+    assert sum(stats.histogram) == 7

@@ -1,0 +1,191 @@
+"""Closed-loop SIL scenarios over CAN, each with physical pass criteria; the same on the virtual bus and vcan0."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cantools
+import numpy as np
+import pytest
+
+import can_dbc
+from hil_sim.profiles import Scenario
+from hil_sim.sil import SilOptions, SilRun
+from sdhl_runtime.config import SdhlConfig
+
+from _solvers import ROOT, ensure
+
+LEADER_IDS = {can_dbc.frame_id(t) for t in (can_dbc.LeaderState, can_dbc.LeaderRadar, can_dbc.LeaderPosition)}
+
+
+@pytest.fixture(scope="module")
+def build_dir():
+    ensure(SdhlConfig(controller="baseline"))
+    return ensure(SdhlConfig())
+
+
+@pytest.fixture(params=["virtual", pytest.param("socketcan", marks=pytest.mark.vcan)])
+def bus(request):
+    if request.param == "socketcan":
+        request.getfixturevalue("vcan_channel")
+    return request.param
+
+
+def run_sil(build_dir, bus, out=None, controller="sdhl", case=2, accel=-6.0, rng=5.0, duration=40.0, **kw):
+    scenario = Scenario(case=case, accel=accel, range=rng, duration=duration, seed=kw.pop("seed", 1))
+    opts = SilOptions(profile=scenario.profile(), controller=controller, duration=duration, bus=bus,
+                      build_dir=build_dir, out=out, seed=scenario.seed, **kw)
+    run = SilRun(opts)
+    return run, run.run()
+
+
+@pytest.mark.parametrize("controller", ["sdhl", "baseline"])
+def test_case2_hard_braking_no_collision(build_dir, bus, controller, tmp_path):
+    """Case 2, -6 m/s^2 by 5 m/s: no collision, a safe minimum gap, every step within the budget."""
+    _, res = run_sil(build_dir, bus, out=tmp_path, controller=controller)
+    m = res.metrics
+    assert m["collisions"] == [0, 0] and m["collisions_detail"] == []
+    assert min(m["min_gap"]) > 5.0
+    assert m["deadline_misses"] == 0
+    assert m["missed_commands"] == 0
+    assert m["rejected_frames"] == {}
+    assert m["partial"] is False
+    for name in ("trajectories.csv", "metrics.json", "can.log"):
+        assert (tmp_path / name).stat().st_size > 0
+
+
+def test_sdhl_damps_the_oscillation_better_than_baseline(build_dir):
+    """Case 1 (+-2 m/s^2, +-2 m/s): the SMPC's follower accelerations range less than the baseline's."""
+    _, sdhl = run_sil(build_dir, "virtual", case=1, accel=2.0, rng=2.0, duration=40.0)
+    _, base = run_sil(build_dir, "virtual", controller="baseline", case=1, accel=2.0, rng=2.0, duration=40.0)
+    assert sdhl.metrics["collisions"] == [0, 0]
+    assert sum(sdhl.metrics["accel_range"]) < sum(base.metrics["accel_range"])
+
+
+def test_leader_messages_lost_mid_run_switch_to_acc_and_back(build_dir, bus):
+    t_off, t_on = 20.0, 25.0
+
+    def drop_leader(t, msg):
+        if t_off <= t < t_on and msg.arbitration_id in LEADER_IDS:
+            return ()
+        return (msg,)
+
+    run, res = run_sil(build_dir, bus, case=1, accel=1.0, rng=1.0, duration=35.0, frame_filter=drop_leader)
+    changes = res.metrics["mode_changes"]
+    for k in (1, 2):
+        mine = [c for c in changes if c["follower"] == k]
+        to_acc = [c for c in mine if c["to"] == "ACC"]
+        back = [c for c in mine if c["from"] == "ACC" and c["to"] == "SDHL"]
+        assert to_acc and t_off < to_acc[0]["t"] <= t_off + 3 * 0.1 + 1e-9, mine
+        assert "LEADER_LOST" in to_acc[0]["faults"]
+        assert back and t_on <= back[0]["t"] <= t_on + 0.3, mine
+    assert res.metrics["collisions"] == [0, 0]
+
+
+def test_ego_sensor_loss_brings_the_car_to_a_controlled_stop(build_dir):
+    ego2 = {can_dbc.frame_id(can_dbc.EgoSensors, 2), can_dbc.frame_id(can_dbc.EgoRangeRate, 2)}
+
+    def drop_ego(t, msg):
+        return () if t >= 15.0 and msg.arbitration_id in ego2 else (msg,)
+
+    run, res = run_sil(build_dir, "virtual", case=1, accel=1.0, rng=1.0, duration=35.0, frame_filter=drop_ego)
+    traj = run.world.trajectories()
+    i = traj.follower(2)
+    assert traj.v[-1, i] == pytest.approx(0.0, abs=0.05)  # stopped
+    assert np.all(np.diff(traj.v[traj.t >= 15.5, i]) <= 1e-9)  # monotone deceleration, no restart
+    assert traj.a[traj.t >= 15.5, i].min() >= -3.0 - 1e-6  # controlled: the stop law's deceleration, no harsher
+    assert any(c["follower"] == 2 and c["to"] == "STOP" for c in res.metrics["mode_changes"])
+    assert res.metrics["collisions"] == [0, 0]
+
+
+def test_injected_solver_fault_is_survived(build_dir):
+    window = range(150, 160)
+
+    def on_step(n, run):
+        node = run.nodes[0]
+        if n + 1 == window.start:
+            node._real = node.controller._step  # noqa: SLF001 - fault injection
+            node.controller._step = lambda *a: 2
+        elif n + 1 == window.stop:
+            node.controller._step = node._real
+
+    run, res = run_sil(build_dir, "virtual", duration=40.0, on_step=on_step)
+    m = res.metrics
+    assert m["collisions"] == [0, 0] and min(m["min_gap"]) > 5.0
+    assert run.nodes[0].stats.solver_failures == len(window)
+    modes = [(c["from"], c["to"]) for c in m["mode_changes"] if c["follower"] == 1]
+    assert ("SDHL", "ACC") in modes and ("STOP", "SDHL") in modes
+
+
+def test_can_log_decoded_with_cantools_reproduces_trajectory_speeds(build_dir, tmp_path):
+    run_sil(build_dir, "virtual", out=tmp_path, duration=12.0)
+    db = cantools.database.load_file(can_dbc.DBC_PATH)
+    speeds: dict[tuple[int, float], float] = {}
+    for line in (tmp_path / "can.log").read_text().splitlines():
+        stamp, _, frame = line.split()[:3]
+        fid, data = frame.split("#")
+        name = db.get_message_by_frame_id(int(fid, 16)).name
+        if name.startswith("EgoSensors_"):
+            k = int(name.rsplit("_", 1)[1])
+            speeds[(k, round(float(stamp.strip("()")), 3))] = db.decode_message(int(fid, 16), bytes.fromhex(data))[
+                "Speed"]
+    with (tmp_path / "trajectories.csv").open() as fh:
+        rows = [r for r in csv.DictReader(fh) if r["role"] == "follower"]
+    checked = 0
+    for r in rows:
+        key = (int(r["vehicle"]) - 1, round(float(r["t"]), 3))
+        if key in speeds:
+            assert abs(speeds[key] - float(r["v"])) <= 0.005 + 1e-4  # half the 0.01 m/s resolution
+            checked += 1
+    assert checked >= 2 * 119
+
+
+@pytest.mark.parametrize("n_followers", [1, 5])
+def test_any_platoon_size(build_dir, n_followers):
+    _, res = run_sil(build_dir, "virtual", n_followers=n_followers, duration=20.0)
+    m = res.metrics
+    assert len(m["min_gap"]) == n_followers and m["collisions"] == [0] * n_followers
+
+
+def test_sil_cli_writes_files_and_json(build_dir, tmp_path):
+    out = subprocess.run(
+        [sys.executable, "-m", "sdhl_runtime.cli", "sil", "--case", "2", "--accel", "-6", "--range", "5",
+         "--duration", "15", "--out", str(tmp_path), "--build-dir", str(build_dir), "--json"],
+        capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    m = json.loads(out.stdout)
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    for key in ("collisions", "min_gap", "accel_range", "min_ps", "fft_mean_magnitude", "fft_mean_frequency",
+                "oscillation_transfer", "deadline_misses", "compute_time_us", "rejected_frames", "mode_changes"):
+        assert key in m and key in saved
+    assert set(m["compute_time_us"]) >= {"median", "p99", "max"}
+    with (tmp_path / "trajectories.csv").open() as fh:
+        header = next(csv.reader(fh))
+    assert header == ["t", "vehicle", "role", "x", "v", "a", "gap", "u", "mode"]
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--case", "1", "--accel", "-2"], "accel"),
+    (["--followers", "9"], "n_followers"),
+    (["--bus", "socketcan", "--channel", "nosuchcan0"], "--bus"),
+])
+def test_sil_bad_input_exits_2(build_dir, tmp_path, args, field):
+    out = subprocess.run([sys.executable, "-m", "sdhl_runtime.cli", "sil", *args, "--duration", "12", "--out",
+                          str(tmp_path), "--build-dir", str(build_dir)], capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 2, out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1 and field in out.stderr
+
+
+def test_benchmark_sixty_seconds_two_followers_lockstep(build_dir):
+    """Benchmark (reported, not asserted): wall time of a 60 s, 2-follower lock-step run on the virtual bus."""
+    t0 = time.perf_counter()
+    _, res = run_sil(build_dir, "virtual", duration=60.0)
+    wall = time.perf_counter() - t0
+    print(f"\nSIL 60 s x 2 followers lock-step: {wall:.2f} s wall, {60.0 / wall:.0f}x real time")
+    assert math.isfinite(wall) and res.metrics["steps"] == 600
