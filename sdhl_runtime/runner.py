@@ -60,10 +60,15 @@ class TimingStats:
 
 
 class LockstepRunner:
-    """One node on one bus, stepped by the caller (the simulator) at simulated time ``now_ns``."""
+    """One node on one bus, stepped by the caller (the simulator) at simulated time ``now_ns``.
+
+    In lock-step there is no wall-clock deadline; the budget is checked against the step's *CPU* time (the
+    thread's CPU clock), which is the controller's own work: a shared, loaded simulation host that preempts the
+    process does not turn into false deadline misses. The real-time runner checks wall-clock deadlines.
+    """
 
     def __init__(self, node: ControllerNode, bus: can.BusABC, budget_ns: int = 10_000_000, quiet_s: float = 0.0,
-                 cpu_clock: Callable[[], int] = time.perf_counter_ns) -> None:
+                 cpu_clock: Callable[[], int] = time.thread_time_ns) -> None:
         self.node = node
         self.bus = bus
         self.quiet_s = quiet_s
