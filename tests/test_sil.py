@@ -8,7 +8,6 @@ import math
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import cantools
 import numpy as np
