@@ -67,7 +67,7 @@ def test_tree_matches_reference(sdhl):
 
 def test_tree_is_best_first_and_within_horizon(sdhl):
     """No candidate left out has a larger realisation probability than any node that was added."""
-    dt, lo, hi = SDHL.vehicle.dt, SDHL.vehicle.a_min, SDHL.vehicle.a_max
+    dt = SDHL.vehicle.dt
     N = SDHL.tree.horizon
     for s in STATES[:80]:
         sdhl.step(s)
@@ -93,7 +93,6 @@ def test_tree_is_best_first_and_within_horizon(sdhl):
                 if pi >= PROB_FLOOR and n == SDHL.tree.n_max:
                     assert pi <= smallest_added * (1 + 1e-12)
         assert all(t["prob"][i] <= t["prob"][t["parent"][i]] for i in range(1, n))
-    del lo, hi
 
 
 def _moments(v: float, s: float, dt: float) -> tuple[float, float]:
