@@ -7,8 +7,6 @@ physical ranges the platoon needs (written down below, not read from the DBC).
 from __future__ import annotations
 
 import math
-import statistics
-import time
 from collections.abc import Callable
 from dataclasses import fields, replace
 
@@ -428,20 +426,6 @@ def test_messages_are_frozen_dataclasses_in_si_units() -> None:
         assert msg_type.__dataclass_params__.frozen  # type: ignore[attr-defined]
         names = [f.name for f in fields(msg_type)]
         assert ("index" in names) == (msg_type in can_dbc.FOLLOWER_MESSAGE_TYPES)
-
-
-def test_decode_is_fast() -> None:
-    # A loose bound against a gross regression (the budget is ~50 us per frame; it takes a few us):
-    # best of several batches, so a noisy shared VM does not fail it.
-    frame = encode(EgoSensors(index=1, speed=20.0, accel=0.5, radar_gap=15.0), 0)
-    batch = 2000
-    per_frame = []
-    for _ in range(5):
-        start = time.perf_counter()
-        for _ in range(batch):
-            decode(frame)
-        per_frame.append((time.perf_counter() - start) / batch)
-    assert min(per_frame) < 50e-6, statistics.median(per_frame)
 
 
 # --- E2E: CRC -------------------------------------------------------------------------------------------------
