@@ -67,22 +67,37 @@ typedef struct {
     int parent[NMAX], depth[NMAX], n_children[NMAX];
     double prob[NMAX], p_branch[NMAX], a_leader[NMAX], a_pred[NMAX], v_leader[NMAX], radar_gap[NMAX];
     double free_resp[NMAX][NX], x0[NX];
-    /* candidate heap (max by realisation probability, ties by creation order) */
+    /* the distribution of each node's children (eq. 13-14): moments, and the upper tails of the interior
+     * edges 1..m-1 (the outer two are computed only when an end interval is added, see cand_value) */
+    double kid_mean[NMAX], kid_sd[NMAX], kid_tail[NMAX][M_INT + 1];
+    /* v_op at the radar gap of a node's children, which all children of one parent share */
+    double kid_vop[NMAX];
+    unsigned char kid_vop_ok[NMAX];
+    /* candidates (creation order = index) and the heap of the best candidate of each sibling group, max by
+     * realisation probability, ties by creation order; cand_next chains a group in that order */
     int heap_n, cand_n;
-    int heap[NCAND], cand_parent[NCAND];
-    double cand_prob[NCAND], cand_p[NCAND], cand_a[NCAND];
+    struct heap_entry { double prob; int cand; } heap[NMAX + 1];
+    int cand_parent[NCAND], cand_next[NCAND];
+    unsigned char cand_int[NCAND];
+    double cand_prob[NCAND], cand_p[NCAND];
     /* per-depth aggregates: P[d-1] = sum pi at depth d, PNL[d] = non-leaf mass at depth d, F[d-1] = sum pi f */
     double P[N_H], PNL[N_H], F[N_H * NX], const_quad, const_hinge;
     /* condensed QP */
     double H[N_H * N_H], g[N_H];
     int nh, n_u;
-    int h_depth[NMAX];
+    /* hinge rows, merged where they coincide (same depth and offset) and grouped by depth: the rows of depth d
+     * are [h_start[d-1], h_start[d]) */
+    int h_start[N_H + 1];
     double h_off[NMAX], h_cost[NMAX];
+    int row_of_parent[NMAX], row_depth[NMAX], last_row_at[N_H + 1], bucket[N_H + 1];
+    double row_off[NMAX], row_cost[NMAX];
     /* IPM iterates: U, t, slacks and multipliers of (hinge rows | t >= 0 | U >= lb | U <= ub) */
     double U[N_H], t[NMAX];
     double s[NCON_MAX], lam[NCON_MAX], ds[NCON_MAX], dlam[NCON_MAX], rp[NCON_MAX], rc[NCON_MAX];
+    /* per iteration: 1/s of every constraint; per hinge row 1/(d1 + d2) and d1/(d1 + d2), d = lam/s */
+    double inv_s[NCON_MAX], inv_d12[NMAX], frac1[NMAX];
     double dU[N_H], dt_[NMAX], rdU[N_H], rdt[NMAX];
-    double K[N_H * N_H], rhs[N_H], Wd[N_H], vd[N_H], zd[N_H];
+    double K[N_H * N_H], rhs[N_H], zd[N_H];
     double ds_aff[NCON_MAX], dlam_aff[NCON_MAX];
     const double *cond_arg[3];
     double *cond_res[2];
@@ -110,48 +125,50 @@ static double clampd(double x, double lo, double hi) { return x < lo ? lo : (x >
 
 static double edge(int i) { return i == M_INT ? AMAX : AMIN + i * ((AMAX - AMIN) / M_INT); }
 
-/* Interval probabilities (tails folded into the end intervals) and truncated-normal means. */
+/* A leader at (or numerically below) standstill has no diffusion: all mass goes to the interval holding the mean. */
+static void degenerate_probs(double mean, double *prob) {
+    int i, taken = 0;
+    for (i = 0; i < M_INT; ++i) {
+        double lo = edge(i), hi = edge(i + 1);
+        int inside = (i == 0 && mean < hi) || (i == M_INT - 1 && mean >= lo) || (lo <= mean && mean < hi);
+        prob[i] = (inside && !taken) ? 1.0 : 0.0;
+        if (inside) taken = 1;
+    }
+}
+
+/* Truncated-normal mean on [edge(i), edge(i+1)] from the edges' upper tails; the point of the interval nearest to
+ * the mean when the mass is too small to divide by. */
+static double truncated_mean(double mean, double sd, int i, double tail_lo, double tail_hi) {
+    double lo = edge(i), hi = edge(i + 1), mass = tail_lo - tail_hi, v;
+    if (mass > MASS_FLOOR)
+        v = mean + sd * (std_pdf((lo - mean) / sd) - std_pdf((hi - mean) / sd)) / mass;
+    else
+        v = clampd(mean, lo, hi);
+    return clampd(v, lo, hi);
+}
+
+/* Interval probabilities (tails folded into the end intervals) and truncated-normal means. The tree computes the
+ * same numbers by the same operations, but the means only for the branches it adds (push_children, cand_value). */
 void ${prefix}_discretise(double mean, double sd, double *prob, double *value) {
     int i;
     if (sd <= SIGMA_FLOOR) {
-        int taken = 0;
-        for (i = 0; i < M_INT; ++i) {
-            double lo = edge(i), hi = edge(i + 1);
-            int inside = (i == 0 && mean < hi) || (i == M_INT - 1 && mean >= lo) || (lo <= mean && mean < hi);
-            prob[i] = (inside && !taken) ? 1.0 : 0.0;
-            if (inside) taken = 1;
-            value[i] = clampd(mean, lo, hi);
-        }
+        degenerate_probs(mean, prob);
+        for (i = 0; i < M_INT; ++i) value[i] = clampd(mean, edge(i), edge(i + 1));
         return;
     }
     {
-        /* each edge's tail and density once: m + 1 erfc/exp instead of 4m */
-        double tail[M_INT + 1], dens[M_INT + 1];
-        for (i = 0; i <= M_INT; ++i) {
-            double z = (edge(i) - mean) / sd;
-            tail[i] = upper_tail(z);
-            dens[i] = std_pdf(z);
-        }
+        double tail[M_INT + 1];
+        for (i = 0; i <= M_INT; ++i) tail[i] = upper_tail((edge(i) - mean) / sd);
         for (i = 0; i < M_INT; ++i) {
             double tl = i == 0 ? 1.0 : tail[i];
             double th = i == M_INT - 1 ? 0.0 : tail[i + 1];
-            double mass = tail[i] - tail[i + 1];
-            double v;
             prob[i] = tl - th;
-            if (mass > MASS_FLOOR)
-                v = mean + sd * (dens[i] - dens[i + 1]) / mass;
-            else
-                v = clampd(mean, edge(i), edge(i + 1));
-            value[i] = clampd(v, edge(i), edge(i + 1));
+            value[i] = truncated_mean(mean, sd, i, tail[i], tail[i + 1]);
         }
     }
 }
 
-static void branch_moments(double v, double s, double *mean, double *sd) {
-    double v_op = V0 / 2.0 * (tanh(s / SC - ALPHA) + tanh(ALPHA));
-    *mean = BETA * (v_op - v);
-    *sd = SIGMA0 * sqrt((v > 0.0 ? v : 0.0) * DT);
-}
+static double optimal_velocity(double s) { return V0 / 2.0 * (tanh(s / SC - ALPHA) + tanh(ALPHA)); }
 
 /* ---------------------------------------------------------------- scenario tree (section 3.4) */
 
@@ -161,47 +178,92 @@ static int cand_better(const ws_t *w, int a, int b) {
     return a < b;
 }
 
+/* the same order on heap entries, which carry their key so that sifting does not chase indices */
+static int entry_better(struct heap_entry a, struct heap_entry b) {
+    return a.prob != b.prob ? a.prob > b.prob : a.cand < b.cand;
+}
+
 static void heap_push(ws_t *w, int c) {
+    struct heap_entry e = {w->cand_prob[c], c};
     int i = w->heap_n++;
-    w->heap[i] = c;
     while (i > 0) {
         int p = (i - 1) / 2;
-        if (!cand_better(w, w->heap[i], w->heap[p])) break;
-        int tmp = w->heap[i]; w->heap[i] = w->heap[p]; w->heap[p] = tmp;
+        if (!entry_better(e, w->heap[p])) break;
+        w->heap[i] = w->heap[p];
         i = p;
     }
+    w->heap[i] = e;
 }
 
-static int heap_pop(ws_t *w) {
-    int top = w->heap[0], i = 0;
-    w->heap[0] = w->heap[--w->heap_n];
+/* Put e at the top in place of the current top (e is not better than it) and restore the heap order. */
+static void heap_replace_top(ws_t *w, struct heap_entry e) {
+    int i = 0, n = w->heap_n;
     for (;;) {
-        int l = 2 * i + 1, r = l + 1, b = i;
-        if (l < w->heap_n && cand_better(w, w->heap[l], w->heap[b])) b = l;
-        if (r < w->heap_n && cand_better(w, w->heap[r], w->heap[b])) b = r;
-        if (b == i) break;
-        int tmp = w->heap[i]; w->heap[i] = w->heap[b]; w->heap[b] = tmp;
+        int l = 2 * i + 1, r = l + 1, b;
+        if (l >= n) break;
+        b = (r < n && entry_better(w->heap[r], w->heap[l])) ? r : l;
+        if (!entry_better(w->heap[b], e)) break;
+        w->heap[i] = w->heap[b];
         i = b;
     }
-    return top;
+    w->heap[i] = e;
 }
 
+/* Put node's children on the candidate list. Only the best of the group enters the heap; the others follow it
+ * through cand_next when it is taken. Since a group's order is the heap's order, the best remaining candidate
+ * overall is always the best of some group's head, so the nodes are added in exactly the order a heap of all
+ * candidates gives (the paper's rule), with a heap of at most one entry per node instead of m. */
 static void push_children(ws_t *w, int node) {
-    double mean, sd, p[M_INT], a[M_INT];
-    int i;
+    double mean, sd, p[M_INT], vop;
+    int i, head = -1;
     if (w->depth[node] >= N_H) return;
-    branch_moments(w->v_leader[node], w->radar_gap[node], &mean, &sd);
-    ${prefix}_discretise(mean, sd, p, a);
+    if (node == 0) {
+        vop = optimal_velocity(w->radar_gap[0]);
+    } else {
+        int par = w->parent[node];
+        if (!w->kid_vop_ok[par]) {
+            w->kid_vop[par] = optimal_velocity(w->radar_gap[node]);
+            w->kid_vop_ok[par] = 1;
+        }
+        vop = w->kid_vop[par];
+    }
+    /* eq. 11: the same operations as branch_moments of the reference */
+    mean = BETA * (vop - w->v_leader[node]);
+    sd = SIGMA0 * sqrt((w->v_leader[node] > 0.0 ? w->v_leader[node] : 0.0) * DT);
+    w->kid_mean[node] = mean;
+    w->kid_sd[node] = sd;
+    if (sd <= SIGMA_FLOOR) {
+        degenerate_probs(mean, p);
+    } else {
+        double *tail = w->kid_tail[node];
+        for (i = 1; i < M_INT; ++i) tail[i] = upper_tail((edge(i) - mean) / sd);
+        for (i = 0; i < M_INT; ++i) p[i] = (i == 0 ? 1.0 : tail[i]) - (i == M_INT - 1 ? 0.0 : tail[i + 1]);
+    }
     for (i = 0; i < M_INT; ++i) {
-        int c;
+        int c, *link;
         if (!(w->prob[node] * p[i] >= PROB_FLOOR)) continue;
         c = w->cand_n++;
         w->cand_parent[c] = node;
+        w->cand_int[c] = (unsigned char)i;
         w->cand_p[c] = p[i];
-        w->cand_a[c] = a[i];
         w->cand_prob[c] = w->prob[node] * p[i];
-        heap_push(w, c);
+        /* insertion into the group's chain; c is the newest, so it goes behind every equal one */
+        link = &head;
+        while (*link >= 0 && !cand_better(w, c, *link)) link = &w->cand_next[*link];
+        w->cand_next[c] = *link;
+        *link = c;
     }
+    if (head >= 0) heap_push(w, head);
+}
+
+/* the leader acceleration of candidate c: its interval's truncated-normal mean (eq. 14) */
+static double cand_value(const ws_t *w, int c) {
+    int par = w->cand_parent[c], i = w->cand_int[c];
+    double mean = w->kid_mean[par], sd = w->kid_sd[par], tail_lo, tail_hi;
+    if (sd <= SIGMA_FLOOR) return clampd(mean, edge(i), edge(i + 1));
+    tail_lo = i == 0 ? upper_tail((edge(0) - mean) / sd) : w->kid_tail[par][i];
+    tail_hi = i == M_INT - 1 ? upper_tail((edge(M_INT) - mean) / sd) : w->kid_tail[par][i + 1];
+    return truncated_mean(mean, sd, i, tail_lo, tail_hi);
 }
 
 /* predecessor acceleration over the transition into a node at depth d (d >= 1) */
@@ -219,6 +281,7 @@ static void add_node(ws_t *w, int parent, double p_branch, double prob, double a
     w->parent[n] = parent;
     w->depth[n] = d;
     w->n_children[n] = 0;
+    w->kid_vop_ok[n] = 0;
     w->n_children[parent] += 1;
     w->p_branch[n] = p_branch;
     w->prob[n] = prob;
@@ -246,6 +309,7 @@ static void grow_tree(ws_t *w, const double *in) {
     w->parent[0] = -1;
     w->depth[0] = 0;
     w->n_children[0] = 0;
+    w->kid_vop_ok[0] = 0;
     w->prob[0] = 1.0;
     w->p_branch[0] = 1.0;
     w->a_leader[0] = in[IN_AL];
@@ -263,27 +327,41 @@ static void grow_tree(ws_t *w, const double *in) {
     w->cand_n = 0;
     push_children(w, 0);
     while (w->n_nodes < NMAX && w->heap_n > 0) {
-        int c = heap_pop(w);
-        int n = w->n_nodes, d = w->depth[w->cand_parent[c]] + 1;
-        add_node(w, w->cand_parent[c], w->cand_p[c], w->cand_prob[c], w->cand_a[c],
-                 pred_accel(in, d, w->cand_a[c]), v_hv);
+        int c = w->heap[0].cand, n = w->n_nodes, d = w->depth[w->cand_parent[c]] + 1, next = w->cand_next[c];
+        double a = cand_value(w, c);
+        if (next >= 0) {
+            struct heap_entry e = {w->cand_prob[next], next};
+            heap_replace_top(w, e);
+        } else if (--w->heap_n > 0) {
+            heap_replace_top(w, w->heap[w->heap_n]);
+        }
+        add_node(w, w->cand_parent[c], w->cand_p[c], w->cand_prob[c], a, pred_accel(in, d, a), v_hv);
         push_children(w, n);
     }
 }
 
 /* ---------------------------------------------------------------- aggregates, condensing, hinge rows */
 
+/* Per-depth aggregates, constants, and the hinge rows of the nodes whose gap error depends on U.
+ *
+ * A hinge row M pi_i max(f_i(3) + h_d.U - e, 0) depends on node i only through (depth, offset f_i(3) - e), so rows
+ * that agree in both are one row with the summed weight -- the same function of U, with fewer slacks. Siblings
+ * always agree (a node's gap error is a function of its parent's state: the disturbance of the transition enters
+ * the speed differences, not the gaps), and for follower k >= 2, whose predecessor acceleration does not depend on
+ * the branch, every node of one depth does; rows are matched against the row of the same parent and the last row
+ * of the same depth, by exact equality, so the merge is exact. */
 static void aggregate(ws_t *w) {
-    int i, k, d;
+    int i, k, d, nrow = 0;
     memset(w->P, 0, sizeof w->P);
     memset(w->PNL, 0, sizeof w->PNL);
     memset(w->F, 0, sizeof w->F);
     w->const_quad = 0.0;
     w->const_hinge = 0.0;
-    w->nh = 0;
+    for (d = 0; d <= N_H; ++d) w->last_row_at[d] = -1;
     for (i = 0; i < w->n_nodes; ++i) {
         double pi = w->prob[i];
         d = w->depth[i];
+        w->row_of_parent[i] = -1;
         if (w->n_children[i] > 0) w->PNL[d] += pi;
         if (i == 0) continue;
         w->P[d - 1] += pi;
@@ -297,13 +375,36 @@ static void aggregate(ws_t *w) {
             if (!GAP_ROW_NONZERO[d - 1]) {
                 if (off > 0.0) w->const_hinge += cost * off; /* does not depend on U */
             } else if (cost > 0.0) {
-                w->h_depth[w->nh] = d;
-                w->h_off[w->nh] = off;
-                w->h_cost[w->nh] = cost;
-                w->nh++;
+                int par = w->parent[i], r = w->row_of_parent[par];
+                if (r < 0 || w->row_off[r] != off) {
+                    r = w->last_row_at[d];
+                    if (r < 0 || w->row_off[r] != off) {
+                        r = nrow++;
+                        w->row_depth[r] = d;
+                        w->row_off[r] = off;
+                        w->row_cost[r] = 0.0;
+                        w->last_row_at[d] = r;
+                    }
+                    w->row_of_parent[par] = r;
+                }
+                w->row_cost[r] += cost;
             }
         }
     }
+    /* group the rows by depth (counting sort, stable) */
+    memset(w->bucket, 0, sizeof w->bucket);
+    for (i = 0; i < nrow; ++i) w->bucket[w->row_depth[i]] += 1;
+    w->h_start[0] = 0;
+    for (d = 1; d <= N_H; ++d) {
+        w->h_start[d] = w->h_start[d - 1] + w->bucket[d];
+        w->bucket[d] = w->h_start[d - 1];
+    }
+    for (i = 0; i < nrow; ++i) {
+        int j = w->bucket[w->row_depth[i]]++;
+        w->h_off[j] = w->row_off[i];
+        w->h_cost[j] = w->row_cost[i];
+    }
+    w->nh = nrow;
 }
 
 static void condense(ws_t *w) {
@@ -362,10 +463,11 @@ static void chol_solve(const double *L, int n, double *b) {
     }
 }
 
-/* Constraint layout: [0, nh) hinge rows t_j - h_j.U >= off_j; [nh, 2nh) t_j >= 0; then U >= lb (n), U <= ub (n). */
+/* Constraint layout: [0, nh) hinge rows t_j - h_j.U >= off_j; [nh, 2nh) t_j >= 0; then U >= lb (n), U <= ub (n).
+ * Hinge rows are grouped by depth (h_start), so every per-row loop runs depth by depth with h_d.U in a register. */
 
 static void residuals(ws_t *w) {
-    int n = w->n_u, nh = w->nh, j, k, r, c;
+    int n = w->n_u, nh = w->nh, j, k, r, c, d;
     const int ob = 2 * nh, ou = 2 * nh + n;
     for (r = 0; r < n; ++r) {
         double acc = w->g[r];
@@ -373,42 +475,50 @@ static void residuals(ws_t *w) {
         w->rdU[r] = acc - w->lam[ob + r] + w->lam[ou + r];
     }
     depth_dots(w->U, n, w->zd);
-    memset(w->vd, 0, sizeof w->vd);
-    for (j = 0; j < nh; ++j) {
-        int d = w->h_depth[j];
-        w->vd[d - 1] += w->lam[j];
-        w->rdt[j] = w->h_cost[j] - w->lam[j] - w->lam[nh + j];
-        w->rp[j] = w->t[j] - w->zd[d - 1] - w->h_off[j] - w->s[j];
-        w->rp[nh + j] = w->t[j] - w->s[nh + j];
+    for (d = 1; d <= N_H; ++d) {
+        const int j1 = w->h_start[d];
+        const double z = w->zd[d - 1];
+        double lsum = 0.0;
+        for (j = w->h_start[d - 1]; j < j1; ++j) {
+            lsum += w->lam[j];
+            w->rdt[j] = w->h_cost[j] - w->lam[j] - w->lam[nh + j];
+            w->rp[j] = w->t[j] - z - w->h_off[j] - w->s[j];
+            w->rp[nh + j] = w->t[j] - w->s[nh + j];
+        }
+        if (j1 > w->h_start[d - 1])
+            for (k = 0; k < n; ++k) w->rdU[k] += lsum * GAP_ROW[d - 1][k];
     }
-    for (j = 0; j < N_H; ++j)
-        if (w->vd[j] != 0.0)
-            for (k = 0; k < n; ++k) w->rdU[k] += w->vd[j] * GAP_ROW[j][k];
     for (k = 0; k < n; ++k) {
         w->rp[ob + k] = w->U[k] - AMIN - w->s[ob + k];
         w->rp[ou + k] = AMAX - w->U[k] - w->s[ou + k];
     }
 }
 
-/* Factor the reduced Newton matrix for the current (s, lam). */
+/* The scalings of the current (s, lam), computed once per iteration (one division per constraint and one per
+ * hinge row; the two Newton solves of an iteration then only multiply), and the factor of the reduced matrix. */
 static int factor(ws_t *w) {
-    int n = w->n_u, nh = w->nh, j, r, c;
-    const int ob = 2 * nh, ou = 2 * nh + n;
-    memset(w->Wd, 0, sizeof w->Wd);
-    for (j = 0; j < nh; ++j) {
-        double d1 = w->lam[j] / w->s[j], d2 = w->lam[nh + j] / w->s[nh + j];
-        w->Wd[w->h_depth[j] - 1] += d1 * d2 / (d1 + d2);
-    }
+    int n = w->n_u, nh = w->nh, j, r, c, d;
+    const int ob = 2 * nh, ou = 2 * nh + n, mc = 2 * nh + 2 * n;
+    for (j = 0; j < mc; ++j) w->inv_s[j] = 1.0 / w->s[j];
     for (r = 0; r < n; ++r)
         for (c = 0; c < n; ++c) w->K[r * N_H + c] = w->H[r * N_H + c];
-    for (r = 0; r < n; ++r) w->K[r * N_H + r] += w->lam[ob + r] / w->s[ob + r] + w->lam[ou + r] / w->s[ou + r];
-    for (j = 0; j < N_H; ++j) {
-        double wd = w->Wd[j];
-        if (wd == 0.0) continue;
+    for (r = 0; r < n; ++r) w->K[r * N_H + r] += w->lam[ob + r] * w->inv_s[ob + r] + w->lam[ou + r] * w->inv_s[ou + r];
+    for (d = 1; d <= N_H; ++d) {
+        const int j1 = w->h_start[d];
+        double wd = 0.0;
+        if (j1 == w->h_start[d - 1]) continue;
+        for (j = w->h_start[d - 1]; j < j1; ++j) {
+            /* eliminating t_j from its two rows leaves d1 d2 / (d1 + d2) on h_d h_d' */
+            double d1 = w->lam[j] * w->inv_s[j], d2 = w->lam[nh + j] * w->inv_s[nh + j];
+            double inv = 1.0 / (d1 + d2);
+            w->inv_d12[j] = inv;
+            w->frac1[j] = d1 * inv;
+            wd += d2 * w->frac1[j];
+        }
         for (r = 0; r < n; ++r) {
-            double hr = GAP_ROW[j][r];
+            double hr = GAP_ROW[d - 1][r];
             if (hr == 0.0) continue;
-            for (c = 0; c < n; ++c) w->K[r * N_H + c] += wd * hr * GAP_ROW[j][c];
+            for (c = 0; c < n; ++c) w->K[r * N_H + c] += wd * hr * GAP_ROW[d - 1][c];
         }
     }
     return cholesky(w->K, n);
@@ -416,49 +526,53 @@ static int factor(ws_t *w) {
 
 /* Solve the Newton system for complementarity residual rc (rp, rd from residuals()); fills dU, dt_, ds, dlam. */
 static void newton(ws_t *w, const double *rc, double *ds, double *dlam) {
-    int n = w->n_u, nh = w->nh, j, k;
-    const int ob = 2 * nh, ou = 2 * nh + n;
-    memset(w->vd, 0, sizeof w->vd);
+    int n = w->n_u, nh = w->nh, j, k, d;
+    const int ob = 2 * nh, ou = 2 * nh + n, mc = 2 * nh + 2 * n;
+    const double *inv_s = w->inv_s, *lam = w->lam, *rp = w->rp;
     for (k = 0; k < n; ++k) {
-        double rho_l = (rc[ob + k] + w->lam[ob + k] * w->rp[ob + k]) / w->s[ob + k];
-        double rho_u = (rc[ou + k] + w->lam[ou + k] * w->rp[ou + k]) / w->s[ou + k];
+        double rho_l = (rc[ob + k] + lam[ob + k] * rp[ob + k]) * inv_s[ob + k];
+        double rho_u = (rc[ou + k] + lam[ou + k] * rp[ou + k]) * inv_s[ou + k];
         w->rhs[k] = -w->rdU[k] - rho_l + rho_u;
     }
-    for (j = 0; j < nh; ++j) {
-        double d1 = w->lam[j] / w->s[j], d2 = w->lam[nh + j] / w->s[nh + j];
-        double rho1 = (rc[j] + w->lam[j] * w->rp[j]) / w->s[j];
-        double rho2 = (rc[nh + j] + w->lam[nh + j] * w->rp[nh + j]) / w->s[nh + j];
-        double rhs_t = -w->rdt[j] - rho1 - rho2;
-        int d = w->h_depth[j];
-        /* hinge row j is [-h_d, e_j]: it contributes +h_d * rho1 to the U right-hand side */
-        w->vd[d - 1] += rho1 + d1 * rhs_t / (d1 + d2);
-        w->dt_[j] = rhs_t; /* stash; completed after dU is known */
+    for (d = 1; d <= N_H; ++d) {
+        const int j1 = w->h_start[d];
+        double acc = 0.0;
+        if (j1 == w->h_start[d - 1]) continue;
+        for (j = w->h_start[d - 1]; j < j1; ++j) {
+            double rho1 = (rc[j] + lam[j] * rp[j]) * inv_s[j];
+            double rho2 = (rc[nh + j] + lam[nh + j] * rp[nh + j]) * inv_s[nh + j];
+            double rhs_t = -w->rdt[j] - rho1 - rho2;
+            /* hinge row j is [-h_d, e_j]: it contributes +h_d * rho1 to the U right-hand side */
+            acc += rho1 + w->frac1[j] * rhs_t;
+            w->dt_[j] = rhs_t; /* stash; completed after dU is known */
+        }
+        for (k = 0; k < n; ++k) w->rhs[k] += acc * GAP_ROW[d - 1][k];
     }
-    for (j = 0; j < N_H; ++j)
-        if (w->vd[j] != 0.0)
-            for (k = 0; k < n; ++k) w->rhs[k] += w->vd[j] * GAP_ROW[j][k];
     memcpy(w->dU, w->rhs, sizeof(double) * (size_t)n);
     chol_solve(w->K, n, w->dU);
     depth_dots(w->dU, n, w->zd);
-    for (j = 0; j < nh; ++j) {
-        double d1 = w->lam[j] / w->s[j], d2 = w->lam[nh + j] / w->s[nh + j];
-        double hdu = w->zd[w->h_depth[j] - 1];
-        w->dt_[j] = (w->dt_[j] + d1 * hdu) / (d1 + d2);
-        ds[j] = w->dt_[j] - hdu + w->rp[j];
-        ds[nh + j] = w->dt_[j] + w->rp[nh + j];
+    for (d = 1; d <= N_H; ++d) {
+        const int j1 = w->h_start[d];
+        const double hdu = w->zd[d - 1];
+        for (j = w->h_start[d - 1]; j < j1; ++j) {
+            double dt = w->dt_[j] * w->inv_d12[j] + w->frac1[j] * hdu;
+            w->dt_[j] = dt;
+            ds[j] = dt - hdu + rp[j];
+            ds[nh + j] = dt + rp[nh + j];
+        }
     }
     for (k = 0; k < n; ++k) {
-        ds[ob + k] = w->dU[k] + w->rp[ob + k];
-        ds[ou + k] = -w->dU[k] + w->rp[ou + k];
+        ds[ob + k] = w->dU[k] + rp[ob + k];
+        ds[ou + k] = -w->dU[k] + rp[ou + k];
     }
-    for (j = 0; j < 2 * nh + 2 * n; ++j) dlam[j] = -(rc[j] + w->lam[j] * ds[j]) / w->s[j];
+    for (j = 0; j < mc; ++j) dlam[j] = -(rc[j] + lam[j] * ds[j]) * inv_s[j];
 }
 
-static double max_step(const double *v, const double *dv, int m) {
-    double a = 1.0;
+/* largest a <= 1 with v + a dv >= 0; divides only where the step shrinks */
+static double max_step(const double *v, const double *dv, int m, double a) {
     int i;
     for (i = 0; i < m; ++i)
-        if (dv[i] < 0.0 && -v[i] / dv[i] < a) a = -v[i] / dv[i];
+        if (dv[i] < 0.0 && v[i] < -a * dv[i]) a = -v[i] / dv[i];
     return a;
 }
 
@@ -470,7 +584,7 @@ static double norm_inf(const double *v, int m) {
 }
 
 static int solve_qp(ws_t *w, int *iters) {
-    int n = w->n_u, nh = w->nh, j, k, it;
+    int n = w->n_u, nh = w->nh, j, k, it, d;
     const int ob = 2 * nh, ou = 2 * nh + n, mc = 2 * nh + 2 * n;
     double gscale = 1.0 + norm_inf(w->g, n);
     /* start: U at the clamped unconstrained minimiser, pulled 10 % inside the box */
@@ -487,13 +601,15 @@ static int solve_qp(ws_t *w, int *iters) {
         w->lam[ou + k] = gscale;
     }
     depth_dots(w->U, n, w->zd);
-    for (j = 0; j < nh; ++j) {
-        double z = w->zd[w->h_depth[j] - 1] + w->h_off[j];
-        w->t[j] = (z > 0.0 ? z : 0.0) + 1.0;
-        w->s[j] = w->t[j] - z;
-        w->s[nh + j] = w->t[j];
-        w->lam[j] = 0.5 * w->h_cost[j];
-        w->lam[nh + j] = 0.5 * w->h_cost[j];
+    for (d = 1; d <= N_H; ++d) {
+        for (j = w->h_start[d - 1]; j < w->h_start[d]; ++j) {
+            double z = w->zd[d - 1] + w->h_off[j];
+            w->t[j] = (z > 0.0 ? z : 0.0) + 1.0;
+            w->s[j] = w->t[j] - z;
+            w->s[nh + j] = w->t[j];
+            w->lam[j] = 0.5 * w->h_cost[j];
+            w->lam[nh + j] = 0.5 * w->h_cost[j];
+        }
     }
     double mu_prev = INFINITY;
     for (it = 0; it < IPM_MAX_ITER; ++it) {
@@ -514,11 +630,8 @@ static int solve_qp(ws_t *w, int *iters) {
         /* predictor */
         for (j = 0; j < mc; ++j) w->rc[j] = w->s[j] * w->lam[j];
         newton(w, w->rc, w->ds_aff, w->dlam_aff);
-        a_aff = max_step(w->s, w->ds_aff, mc);
-        {
-            double a2 = max_step(w->lam, w->dlam_aff, mc);
-            if (a2 < a_aff) a_aff = a2;
-        }
+        a_aff = max_step(w->s, w->ds_aff, mc, 1.0);
+        a_aff = max_step(w->lam, w->dlam_aff, mc, a_aff);
         for (j = 0; j < mc; ++j) mu_aff += (w->s[j] + a_aff * w->ds_aff[j]) * (w->lam[j] + a_aff * w->dlam_aff[j]);
         mu_aff /= mc;
         sigma = mu_aff / mu;
@@ -532,11 +645,8 @@ static int solve_qp(ws_t *w, int *iters) {
         for (j = 0; j < mc; ++j)
             w->rc[j] = w->s[j] * w->lam[j] + (stalled ? 0.0 : w->ds_aff[j] * w->dlam_aff[j]) - sigma * mu;
         newton(w, w->rc, w->ds, w->dlam);
-        a = max_step(w->s, w->ds, mc);
-        {
-            double a2 = max_step(w->lam, w->dlam, mc);
-            if (a2 < a) a = a2;
-        }
+        a = max_step(w->s, w->ds, mc, 1.0);
+        a = max_step(w->lam, w->dlam, mc, a);
         a = a * 0.995 < 1.0 ? a * 0.995 : 1.0;
         for (k = 0; k < n; ++k) w->U[k] += a * w->dU[k];
         for (j = 0; j < nh; ++j) w->t[j] += a * w->dt_[j];
@@ -550,18 +660,20 @@ static int solve_qp(ws_t *w, int *iters) {
 }
 
 /* eq. 16 at U, with the true max() of the hinge (not the slacks) */
-static double objective(const ws_t *w) {
-    int n = w->n_u, r, c, j;
+static double objective(ws_t *w) {
+    int n = w->n_u, r, c, j, d;
     double J = w->const_quad + w->const_hinge;
     for (r = 0; r < n; ++r) {
         double acc = 0.0;
         for (c = 0; c < n; ++c) acc += w->H[r * N_H + c] * w->U[c];
         J += 0.5 * w->U[r] * acc + w->g[r] * w->U[r];
     }
-    for (j = 0; j < w->nh; ++j) {
-        double z = gap_dot(w->h_depth[j], w->U, n) + w->h_off[j];
-        if (z > 0.0) J += w->h_cost[j] * z;
-    }
+    depth_dots(w->U, n, w->zd);
+    for (d = 1; d <= N_H; ++d)
+        for (j = w->h_start[d - 1]; j < w->h_start[d]; ++j) {
+            double z = w->zd[d - 1] + w->h_off[j];
+            if (z > 0.0) J += w->h_cost[j] * z;
+        }
     return J;
 }
 
