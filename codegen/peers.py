@@ -268,13 +268,13 @@ class OsqpPeer(Peer):
         self._A_pattern.sort_indices()
         self._P_pattern.sort_indices()
         self._nx = nx
-        # OSQP 1.x renamed "polish" to "polishing" and raises on failure unless told not to
+        # OSQP 1.x renamed "polish" and "warm_start", and raises on failure unless told not to
         v1 = int(version("osqp").split(".")[0]) >= 1
-        polish = {"polishing": True} if v1 else {"polish": True}
+        names = {"polishing": True, "warm_starting": False} if v1 else {"polish": True, "warm_start": False}
         self._solver = osqp.OSQP()
         self._solver.setup(self._P_pattern, np.zeros(nx), self._A_pattern, -np.ones(pattern.shape[0]),
                            np.ones(pattern.shape[0]), verbose=False, eps_abs=1e-10, eps_rel=1e-10,
-                           polish_refine_iter=10, warm_start=False, max_iter=100000, **polish)
+                           polish_refine_iter=10, max_iter=100000, **names)
         self._solve_kwargs = {"raise_error": False} if v1 else {}
 
     def _values(self, pattern: Any, dense: np.ndarray) -> np.ndarray:
