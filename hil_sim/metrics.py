@@ -158,6 +158,26 @@ def min_perceived_safety(gap: ArrayLike, v_rear: ArrayLike, v_front: ArrayLike) 
     return float(perceived_safety(time_to_collision(gap, v_rear, v_front)).min())
 
 
+def mean_perceived_safety(gap: ArrayLike, v_rear: ArrayLike, v_front: ArrayLike) -> float:
+    """Time-average of ``P_s`` of one follower (our reading of the paper's aggregate "perceived safety").
+
+    The paper quotes perceived safety apart from the minimum ``P_s`` without defining the aggregate; the mean over
+    the samples is the plain one. It is 1 for a run whose gap never closes.
+    """
+    return float(perceived_safety(time_to_collision(gap, v_rear, v_front)).mean())
+
+
+def max_inverse_ttc(gap: ArrayLike, v_rear: ArrayLike, v_front: ArrayLike) -> float:
+    """Peak closing rate relative to the gap, ``max(max(v_rear - v_front, 0) / gap)`` in 1/s (= ``max 1 / TTC``).
+
+    A surrogate of actual (not perceived) collision risk that stays finite when the gap never closes (then 0),
+    unlike the minimum TTC. ``inf`` at or past contact (gap <= 0).
+    """
+    ttc = time_to_collision(gap, v_rear, v_front)
+    with np.errstate(divide="ignore"):
+        return float(np.max(1.0 / ttc))
+
+
 def min_gap(gap: ArrayLike) -> float:
     """Minimum following distance (bumper-to-bumper gap) over time (paper MOE "minimum following distance")."""
     return float(_signal("gap", gap).min())

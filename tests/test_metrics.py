@@ -14,6 +14,8 @@ from hil_sim.metrics import (
     count_collisions,
     fft_mean_frequency,
     fft_mean_magnitude,
+    max_inverse_ttc,
+    mean_perceived_safety,
     min_gap,
     min_perceived_safety,
     oscillation_transfer,
@@ -142,6 +144,25 @@ def test_min_perceived_safety_of_a_constant_speed_approach() -> None:
     gap = 20.0 - 5.0 * t
     got = min_perceived_safety(gap, np.full_like(t, 20.0), np.full_like(t, 15.0))
     assert got == pytest.approx(1.0 / (1.0 + math.exp(2.2 - (4.0 - t[-1]))), abs=1e-12)
+
+
+def test_mean_perceived_safety_of_a_constant_speed_approach_then_opening() -> None:
+    # closing at 5 m/s from 20 m: TTC = 4 - t for 30 samples, then 10 samples opening (TTC = inf, P_s = 1)
+    t = np.arange(0, 30) * DT
+    gap = np.concatenate((20.0 - 5.0 * t, np.full(10, 5.5)))
+    v_rear = np.concatenate((np.full(30, 20.0), np.full(10, 14.0)))
+    v_front = np.full(40, 15.0)
+    expected = (np.sum(1.0 / (1.0 + np.exp(2.2 - (4.0 - t)))) + 10.0) / 40.0
+    assert mean_perceived_safety(gap, v_rear, v_front) == pytest.approx(expected, abs=1e-12)
+    assert mean_perceived_safety([10.0, 10.0], [15.0, 15.0], [15.0, 15.0]) == 1.0
+
+
+def test_max_inverse_ttc_is_the_peak_closing_rate_over_gap() -> None:
+    t = np.arange(0, 30) * DT
+    gap = 20.0 - 5.0 * t  # 1/TTC = 5 / gap, largest at the last sample
+    assert max_inverse_ttc(gap, np.full_like(t, 20.0), np.full_like(t, 15.0)) == pytest.approx(5.0 / gap[-1])
+    assert max_inverse_ttc([10.0, 12.0], [15.0, 15.0], [16.0, 15.0]) == 0.0  # never closing
+    assert max_inverse_ttc([1.0, 0.0], [15.0, 15.0], [10.0, 10.0]) == math.inf  # contact
 
 
 def test_min_gap_collisions_and_time_below_gap() -> None:

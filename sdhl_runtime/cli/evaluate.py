@@ -1,0 +1,229 @@
+"""``sdhl evaluate``: the paper's test grid (or real-data replays) for both controllers, many seeds per cell, on
+a local process pool or a Dask cluster; writes ``metrics.json``, ``report.md`` and the figures (DESIGN.md).
+
+Runs are stored one file each under ``OUT/runs/`` as they finish; rerunning the same command resumes an
+interrupted campaign. ``distributed`` is imported only with ``--scheduler``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from ..errors import ConfigError
+from .common import add_build_dir, add_driver_params, add_json, config_from_args, print_json, writable_dir
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    from hil_sim.evaluate import DEFAULT_SEEDS, DEFAULT_TREE_SIZES, DEFAULT_WORKERS, GRIDS
+
+    p = sub.add_parser("evaluate", help="the paper's grid (or real-data replays) for SDHL and the baseline: "
+                                        "metrics.json, report.md, figures")
+    p.add_argument("--grid", choices=GRIDS, default="paper",
+                   help="paper: Table 1 (Case 1 and 2, 18 cells); replay: real front-vehicle speeds from --data")
+    p.add_argument("--cells", default=None, metavar="IDS",
+                   help="comma-separated cell ids to run (default: the whole grid), e.g. case1_a2_r2,case2_a-6_r5")
+    p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS,
+                   help=f"Monte Carlo runs of the human leader per cell and controller (default {DEFAULT_SEEDS})")
+    p.add_argument("--out", type=Path, default=Path("build") / "eval", help="output folder (default build/eval)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run on this existing Dask distributed scheduler instead of the local process pool")
+    p.add_argument("--connect-timeout", type=float, default=5.0, metavar="S",
+                   help="seconds to wait for --scheduler (default 5)")
+    p.add_argument("--workers", type=int, default=DEFAULT_WORKERS,
+                   help=f"local worker processes (default {DEFAULT_WORKERS}; ignored with --scheduler)")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds per run, settle included (default 60; replay: the window, capped by this)")
+    p.add_argument("--data", type=Path, nargs="+", default=None,
+                   help="replay: pair CSV files or folders (default ../shared/data beside the checkout)")
+    p.add_argument("--profile", type=Path, default=None, metavar="FILE",
+                   help="`sdhl profile --json` output for the computation-time figure (default: measure here)")
+    p.add_argument("--tree-sizes", default=",".join(str(n) for n in DEFAULT_TREE_SIZES),
+                   help="tree sizes to time when there is no --profile (default %(default)s)")
+    p.add_argument("--no-generate", action="store_true", help="do not build missing solvers, fail instead")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--no-figures", action="store_true", help="write report.md without drawing the PNG figures")
+    add_build_dir(p)
+    add_driver_params(p)
+    add_json(p)
+    p.set_defaults(func=run)
+
+
+def _sizes(text: str) -> list[int]:
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise ConfigError("--tree-sizes", f"expected comma-separated integers, got {text!r}") from None
+    if not sizes or any(not 2 <= n <= 2000 for n in sizes):
+        raise ConfigError("--tree-sizes", f"need sizes in 2..2000, got {text!r}")
+    return sorted(set(sizes))
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    from hil_sim.profiles import DEFAULT_SETTLE
+
+    if args.seeds < 1:
+        raise ConfigError("--seeds", f"must be >= 1, got {args.seeds}")
+    if args.workers < 1:
+        raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
+    if args.duration is not None and not args.duration > DEFAULT_SETTLE + 1.0:
+        raise ConfigError("--duration", f"must exceed the settle time {DEFAULT_SETTLE:g} s by at least 1 s, "
+                                        f"got {args.duration}")
+    if not args.connect_timeout > 0:
+        raise ConfigError("--connect-timeout", f"must be > 0, got {args.connect_timeout}")
+    if args.scheduler is not None:
+        from hil_sim.evaluate import check_scheduler_address
+
+        check_scheduler_address(args.scheduler)
+
+
+def _solver_dir(config: Any, build_dir: Path) -> Path:
+    """The default configuration's solvers live in ``build_dir``; others (``--driver-params``) in a folder of
+    their own, keyed by spec hash: a process cannot load two libraries of one name from one path."""
+    from ..config import SdhlConfig, spec_hash
+
+    if config.with_controller("sdhl") == SdhlConfig():
+        return build_dir
+    return build_dir / "variants" / spec_hash(config.with_controller("sdhl"))
+
+
+def _ensure_solvers(config: Any, build_dir: Path, allow_generate: bool) -> list[dict[str, str]]:
+    from ..config import spec_hash
+    from ..errors import SolverError
+    from ..solver import library_path
+    from .sil import _ensure_solver
+
+    out = []
+    for ctrl in ("sdhl", "baseline"):
+        cfg = config.with_controller(ctrl)
+        _ensure_solver(cfg, build_dir, allow_generate)
+        if not library_path(cfg, build_dir).exists():
+            raise SolverError(f"solver {cfg.solver_name} not found in {build_dir}; run `sdhl generate` "
+                              "or drop --no-generate")
+        out.append({"controller": ctrl, "name": cfg.solver_name, "spec_hash": spec_hash(cfg)})
+    return out
+
+
+def _compute_time(args: argparse.Namespace, config: Any, build_dir: Path, records: dict[str, Any],
+                  specs: list[Any]) -> dict[str, Any] | None:
+    """A measurement over the tree cell's recorded states (cached in OUT), when there is no ``--profile``."""
+    from hil_sim import evaluate as ev
+    from hil_sim.evaluate import inputs_from_series, measure_compute_time
+
+    from ..config import spec_hash
+
+    sizes = _sizes(args.tree_sizes)
+    tree_rec = next((records[s.id] for s in specs if s.detail and s.controller == "sdhl" and s.id in records
+                     and "tree" in records[s.id]), None)
+    tree_rec = tree_rec or next((records[s.id] for s in specs if s.detail and s.id in records), None)
+    if tree_rec is None:
+        return None
+    key = {"sizes": sizes, "spec_hash": spec_hash(config.with_controller("sdhl")), "run": tree_rec["id"],
+           "version": 1}
+    cache = args.out / "compute_time.json"
+    try:
+        cached = json.loads(cache.read_text())
+        if cached.get("key") == key:
+            return cached["compute_time"]
+    except (OSError, ValueError, AttributeError):
+        pass
+    length = config.vehicle.vehicle_length
+    states = [s for k in (1, 2) for s in inputs_from_series(tree_rec["series"], k, length)]
+    print(f"sdhl evaluate: timing the compiled step for tree sizes {','.join(map(str, sizes))} "
+          f"on {len(states)} recorded states", file=sys.stderr)
+    result = measure_compute_time(config, build_dir, sizes, states, repeat=3,
+                                  allow_generate=not args.no_generate)
+    result["states_from"] = tree_rec["id"]
+    ev.write_json_atomic(cache, {"key": key, "compute_time": result})
+    return result
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil_sim import evaluate as ev
+    from hil_sim.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
+
+    _check_args(args)
+    writable_dir(args.out)
+    profile = ev.load_profile(args.profile) if args.profile is not None else None
+    config = config_from_args(args, controller="sdhl")
+    build_dir = _solver_dir(config, args.build_dir)
+    if args.grid == "replay":
+        from hil_sim.eval_replay import load_traces
+
+        cells = ev.replay_cells(load_traces(args.data))
+    else:
+        cells = ev.paper_cells()
+    cells = ev.select_cells(cells, None if args.cells is None else
+                            [c.strip() for c in args.cells.split(",") if c.strip()], args.grid)
+    solvers = _ensure_solvers(config, build_dir, not args.no_generate)
+    settings = ev.Settings(config=config, build_dir=str(build_dir.resolve()), duration=args.duration,
+                           tree_cell=ev.tree_cell_id(cells))
+    specs = ev.plan(cells, list(range(args.seeds)))
+    store = ev.RunStore(args.out)
+    pool = ev.DaskPool(args.scheduler, args.connect_timeout) if args.scheduler else ev.LocalPool(args.workers)
+
+    def on_term(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        outcome = ev.run_campaign(specs, settings, store, pool, progress=not args.no_progress)
+    finally:
+        pool.close()
+        signal.signal(signal.SIGTERM, previous)
+
+    durations = sorted({settings.run_duration(c) for c in cells})
+    campaign = {
+        "grid": args.grid, "seeds": args.seeds, "settle": settings.settle, "n_followers": settings.n_followers,
+        "durations_s": durations,
+        "duration_desc": f"{durations[0]:g} s" if len(durations) == 1 else f"{durations[0]:g}-{durations[-1]:g} s",
+        "solvers": ", ".join(f"{s['name']} (spec {s['spec_hash']})" for s in solvers),
+        "driver": (f"{args.driver_params}" if args.driver_params else "paper Table 2")
+        + f" (v0 {config.driver.v0:g}, beta {config.driver.beta:g}, s_c {config.driver.s_c:g}, "
+          f"alpha {config.driver.alpha:g}, sigma0 {config.driver.sigma0:g}, {config.driver.intervals} intervals)",
+        "cells": [{"cell": c.id, **c.describe(), "note": c.note} for c in cells],
+        "tree_cell": settings.tree_cell, "tree_time": settings.tree_time,
+    }
+    compute = profile
+    if compute is None and outcome.records and not outcome.interrupted:
+        compute = _compute_time(args, config, build_dir, outcome.records, specs)
+    doc = ev.document(specs, outcome, campaign, compute)
+    ev.write_json_atomic(args.out / "metrics.json", doc)
+    written: dict[str, Any] = {"report": None, "figures": []}
+    if outcome.records and not outcome.interrupted:  # an interrupted campaign is left quickly: no figures
+        written = write_report(doc, ev.details(specs, outcome.records), args.out, notes=setup_notes(doc),
+                               figures=not args.no_figures)
+
+    summary = {
+        "out": str(args.out), "metrics": str(args.out / "metrics.json"), **written,
+        "runs_planned": len(specs), "runs_finished": len(outcome.records), "runs_executed_now": outcome.executed,
+        "runs_reused": outcome.reused, "runs_failed": len(outcome.failed), "wall_s": outcome.wall_s,
+        "runs_per_s": outcome.runs_per_s, "interrupted": outcome.interrupted,
+        "headline": [{"metric": h["key"], "paper": h["paper"], "ours_pct": h["all"]["mean_pct"],
+                      "ci95_pct": h["all"]["ci95_pct"], **h["verdict"]} for h in doc["headline"]],
+        "collisions": {c: v["runs_with_collision"] for c, v in doc["checks"].items()},
+    }
+    if args.json:
+        print_json(summary)
+    else:
+        rate = f", {outcome.runs_per_s:.2f} runs/s" if outcome.runs_per_s else ""
+        print(f"{len(outcome.records)}/{len(specs)} runs ({outcome.executed} now, {outcome.reused} reused) in "
+              f"{outcome.wall_s:.0f} s{rate}; {outcome.executor}")
+        for h in summary["headline"]:
+            print(f"  {h['metric']:<26} paper {h['paper']:<15} ours {fmt_pct(h['ours_pct'])} "
+                  f"{fmt_pct_ci(h['ci95_pct'])}  ({h['direction']})")
+        print(f"  collisions (runs): {summary['collisions']}")
+        print(f"report: {written['report']}  metrics: {summary['metrics']}")
+    if outcome.interrupted:
+        print(f"sdhl evaluate: interrupted; {len(outcome.records)}/{len(specs)} runs saved in {store.dir}; "
+              "rerun the same command to resume", file=sys.stderr)
+        return 130
+    if outcome.failed:
+        run_id, error = outcome.failed[0]
+        print(f"sdhl evaluate: error: {len(outcome.failed)} run(s) failed, first {run_id}: {error}", file=sys.stderr)
+        return 1
+    return 0
