@@ -96,7 +96,7 @@ typedef struct {
     double s[NCON_MAX], lam[NCON_MAX], ds[NCON_MAX], dlam[NCON_MAX], rp[NCON_MAX], rc[NCON_MAX];
     /* per iteration: 1/s of every constraint; per hinge row 1/(d1 + d2) and d1/(d1 + d2), d = lam/s */
     double inv_s[NCON_MAX], inv_d12[NMAX], frac1[NMAX];
-    double dU[N_H], dt_[NMAX], rdU[N_H], rdt[NMAX];
+    double dU[N_H], dt_[NMAX], rdU[N_H], rdt[NMAX], rd_scale;
     double K[N_H * N_H], rhs[N_H], zd[N_H];
     double ds_aff[NCON_MAX], dlam_aff[NCON_MAX];
     const double *cond_arg[3];
@@ -122,6 +122,7 @@ static double now_us(void) {
 static double upper_tail(double z) { return 0.5 * erfc(z / SQRT2); }
 static double std_pdf(double z) { return INV_SQRT_2PI * exp(-0.5 * z * z); }
 static double clampd(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+static double maxd(double a, double b) { return a > b ? a : b; }
 
 static double edge(int i) { return i == M_INT ? AMAX : AMIN + i * ((AMAX - AMIN) / M_INT); }
 
@@ -469,10 +470,14 @@ static void chol_solve(const double *L, int n, double *b) {
 static void residuals(ws_t *w) {
     int n = w->n_u, nh = w->nh, j, k, r, c, d;
     const int ob = 2 * nh, ou = 2 * nh + n;
+    /* rd_scale: the largest term of the dual residual, so that its tolerance is relative to what is summed */
+    w->rd_scale = 1.0;
     for (r = 0; r < n; ++r) {
-        double acc = w->g[r];
+        double acc = 0.0;
         for (c = 0; c < n; ++c) acc += w->H[r * N_H + c] * w->U[c];
-        w->rdU[r] = acc - w->lam[ob + r] + w->lam[ou + r];
+        w->rd_scale = maxd(w->rd_scale, maxd(fabs(acc), fabs(w->g[r])));
+        w->rd_scale = maxd(w->rd_scale, maxd(w->lam[ob + r], w->lam[ou + r]));
+        w->rdU[r] = w->g[r] + acc - w->lam[ob + r] + w->lam[ou + r];
     }
     depth_dots(w->U, n, w->zd);
     for (d = 1; d <= N_H; ++d) {
@@ -486,7 +491,10 @@ static void residuals(ws_t *w) {
             w->rp[nh + j] = w->t[j] - w->s[nh + j];
         }
         if (j1 > w->h_start[d - 1])
-            for (k = 0; k < n; ++k) w->rdU[k] += lsum * GAP_ROW[d - 1][k];
+            for (k = 0; k < n; ++k) {
+                w->rdU[k] += lsum * GAP_ROW[d - 1][k];
+                w->rd_scale = maxd(w->rd_scale, fabs(lsum * GAP_ROW[d - 1][k]));
+            }
     }
     for (k = 0; k < n; ++k) {
         w->rp[ob + k] = w->U[k] - AMIN - w->s[ob + k];
@@ -576,6 +584,13 @@ static double max_step(const double *v, const double *dv, int m, double a) {
     return a;
 }
 
+/* the fraction-to-the-boundary step (99.5 %) for the direction (ds, dlam) */
+static double step_length(const ws_t *w, int mc) {
+    double a = max_step(w->s, w->ds, mc, 1.0);
+    a = max_step(w->lam, w->dlam, mc, a);
+    return a * 0.995 < 1.0 ? a * 0.995 : 1.0;
+}
+
 static double norm_inf(const double *v, int m) {
     double a = 0.0;
     int i;
@@ -620,7 +635,9 @@ static int solve_qp(ws_t *w, int *iters) {
         mu /= mc;
         {
             double rd = norm_inf(w->rdU, n), rdt = norm_inf(w->rdt, nh), rpn = norm_inf(w->rp, mc);
-            if (rd <= 1e-10 * gscale && rdt <= 1e-10 * (1.0 + M_HINGE) && rpn <= 1e-10 && mu <= 1e-14 * gscale) {
+            /* the dual residual relative to its largest term: near the end the hinge and bound multipliers
+             * (up to M pi) make it a sum of large terms whose rounding alone can exceed an absolute 1e-10 */
+            if (rd <= 1e-10 * w->rd_scale && rdt <= 1e-10 * (1.0 + M_HINGE) && rpn <= 1e-10 && mu <= 1e-14 * gscale) {
                 *iters = it;
                 return ST_OK;
             }
@@ -645,9 +662,20 @@ static int solve_qp(ws_t *w, int *iters) {
         for (j = 0; j < mc; ++j)
             w->rc[j] = w->s[j] * w->lam[j] + (stalled ? 0.0 : w->ds_aff[j] * w->dlam_aff[j]) - sigma * mu;
         newton(w, w->rc, w->ds, w->dlam);
-        a = max_step(w->s, w->ds, mc, 1.0);
-        a = max_step(w->lam, w->dlam, mc, a);
-        a = a * 0.995 < 1.0 ? a * 0.995 : 1.0;
+        a = step_length(w, mc);
+        /* The corrector can also overshoot within one step: after a badly blocked predictor (an input far from
+         * its optimum, its bound's multiplier about to vanish) the corrected step raised mu, and alternating
+         * with the centred step above cycled for 80 iterations (seen at 200 nodes on a follower-2 state). So a
+         * corrected step must cut mu by 10 % of its length, or the centred step is taken in its place. */
+        if (!stalled) {
+            double mu_new = 0.0;
+            for (j = 0; j < mc; ++j) mu_new += (w->s[j] + a * w->ds[j]) * (w->lam[j] + a * w->dlam[j]);
+            if (mu_new / mc > (1.0 - 0.1 * a) * mu) {
+                for (j = 0; j < mc; ++j) w->rc[j] = w->s[j] * w->lam[j] - 0.3 * mu;
+                newton(w, w->rc, w->ds, w->dlam);
+                a = step_length(w, mc);
+            }
+        }
         for (k = 0; k < n; ++k) w->U[k] += a * w->dU[k];
         for (j = 0; j < nh; ++j) w->t[j] += a * w->dt_[j];
         for (j = 0; j < mc; ++j) {
