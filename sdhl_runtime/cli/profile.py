@@ -377,6 +377,9 @@ def print_table(report: dict[str, Any]) -> None:
               f"{r['qp_iterations_median']:>3.0f}/{r['qp_iterations_max']:<3d} "
               f"{r['depth_min']:>3d}-{r['depth_max']:<3d} | {r['workspace_bytes'] / 1024:>7.1f}"
               + (f"   {r['failed_steps']} FAILED" if r["failed_steps"] else ""))
+    m = report["machine"]
+    print(f"machine: {m['cpu']}, {m['cores']} cores, load average {m['load_average_1_5_15_min']} "
+          f"(other processes on a loaded machine lengthen mostly p99 and max)")
     sl = report["slope"]
     if sl["us_per_10_nodes"] is not None:
         print(f"slope {sl['sizes'][0]}..{sl['sizes'][-1]} nodes: {sl['us_per_10_nodes']:.2f} us per 10 nodes "
@@ -407,27 +410,28 @@ def plot(report: dict[str, Any], path: Path) -> None:
 
     res = report["results"]
     x = [r["nodes"] for r in res]
-    fig, ax = plt.subplots(figsize=(7.0, 4.5), dpi=120)
+    fig, ax = plt.subplots(figsize=(9.5, 4.5), dpi=120)
     ax.fill_between(x, [r["p1_us"] for r in res], [r["p99_us"] for r in res], color="tab:blue", alpha=0.2,
                     label="ours, p1-p99 band")
     ax.plot(x, [r["median_us"] for r in res], "o-", color="tab:blue", label="ours, median (full step from Python)")
     ax.plot(x, [r["p99_us"] for r in res], ":", color="tab:blue", linewidth=1, label="ours, p99")
     px = sorted(PAPER_POINTS_US)
     ax.plot(px, [PAPER_POINTS_US[n] for n in px], "s--", color="tab:red",
-            label="paper (MATLAB quadprog, i5-13500H): 3.2 ms / 8.1 ms")
+            label="paper (MATLAB quadprog, i5-13500H)")
     markers = {"casadi": "^", "cvxpy": "v", "osqp": "D"}
+    short = {"casadi": "CasADi + qpOASES", "cvxpy": "cvxpy + Clarabel", "osqp": "OSQP"}
     for name in report["peers"].get("names", []):
         pts = [(e["nodes"], e[name]["median_us"]) for e in report["peers"]["results"]]
         if pts:
             ax.plot([p[0] for p in pts], [p[1] for p in pts], markers.get(name, "x"), linestyle="none",
-                    label=f"peer {name}: {report['peers']['results'][0][name]['solver']}")
+                    label=f"peer: {short.get(name, name)} (QP only, from Python)")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("scenario-tree size n_max (nodes)")
     ax.set_ylabel("computation time per step (us)")
     ax.set_title(f"SDHL step against tree size ({report['stream']['states']} closed-loop states)")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     fig.tight_layout()
     fig.savefig(path, format="png")
     plt.close(fig)
@@ -444,7 +448,13 @@ def _machine(report_cflags: Any) -> dict[str, Any]:
                 break
     except OSError:
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "cflags": report_cflags}
+    try:
+        load = [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        load = None
+    # the load average says how much of the tail is other processes' (a shared VM: see DESIGN.md pitfalls)
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(), "cflags": report_cflags,
+            "load_average_1_5_15_min": load}
 
 
 def run(args: argparse.Namespace) -> int:
