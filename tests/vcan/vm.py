@@ -680,6 +680,16 @@ def run_vm(command: list[str]) -> int:
         shutil.rmtree(rundir, ignore_errors=True)
 
 
+def die_with_parent() -> None:
+    """In the QEMU child: get SIGKILL if we die, so a killed runner never leaves a VM behind."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
 def stream_qemu(cmd: list[str], nonce: str, rundir: Path, timeout: float, t_start: float) -> int:
     """Run QEMU, copy the command's part of the console to stdout, return the command's exit status."""
     begin = f"<<SDHL-VM-BEGIN {nonce}>>\n".encode()
@@ -687,7 +697,7 @@ def stream_qemu(cmd: list[str], nonce: str, rundir: Path, timeout: float, t_star
     end_re = re.compile(re.escape(end_prefix) + rb"(\d+)>>")
     out = sys.stdout.buffer
     proc = subprocess.Popen(
-        cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True
+        cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, preexec_fn=die_with_parent
     )
     deadline = t_start + timeout
     state = "boot"  # boot -> run (between the markers) -> done
@@ -698,10 +708,7 @@ def stream_qemu(cmd: list[str], nonce: str, rundir: Path, timeout: float, t_star
 
     def kill():
         if proc.poll() is None:
-            try:
-                os.killpg(proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+            proc.kill()
         proc.wait()
 
     def on_signal(signum, _frame):
@@ -807,6 +814,9 @@ def main(argv: list[str]) -> int:
                 return 127 if exc.errno == errno.ENOENT else 126
         return run_vm(argv)
     except VMError as exc:
+        log(f"error: {exc}")
+        return EXIT_INFRA
+    except (OSError, subprocess.CalledProcessError) as exc:
         log(f"error: {exc}")
         return EXIT_INFRA
 
