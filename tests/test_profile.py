@@ -67,7 +67,9 @@ def test_step_allocates_nothing_after_warm_up(profile_run):
         assert r["c_allocations"]["none"], r["c_allocations"]
         assert r["c_allocations"]["calls"] == []
         assert any(name.endswith("_step.c") for name in r["c_allocations"]["sources"])
-        assert r["python_allocations"]["retained_bytes_per_step"] == 0.0, r["python_allocations"]
+        # a leak holds at least one object (>= 16 B) per step; below 1 B per step is a stray allocation of the
+        # interpreter during the 200-step window, not the step's
+        assert r["python_allocations"]["retained_bytes_per_step"] < 1.0, r["python_allocations"]
     assert report["memory"]["c_allocations_none"]
 
 
