@@ -234,7 +234,7 @@ def load_pairs(paths: Sequence[str | Path], pair_ids: Sequence[int] | None = Non
             if np.diff(np.flatnonzero(m)).max(initial=1) != 1:
                 raise ConfigError(f"{field}: pair {pid}", "rows of the pair are not contiguous in the file")
 
-            def col(name: str, m: np.ndarray = m) -> np.ndarray:
+            def col(name: str, m: np.ndarray = m, cols: dict[str, np.ndarray] = cols) -> np.ndarray:
                 return cols[name][m].copy()
 
             t = col("t")

@@ -15,6 +15,12 @@ from .calibration import CalibrationResult, Z50, Z90, residuals
 MAX_PAIRS = 4
 
 
+def _source_label(source: str) -> str:
+    """'.../openacc_astazero_human_pairs.csv' -> 'astazero', '.../ngsim_i80_precise_pairs.csv' -> 'ngsim'."""
+    stem = Path(source).stem
+    return stem.removeprefix("openacc_").split("_")[0]
+
+
 def _pick(pairs: list[Pair], k: int) -> list[Pair]:
     """Up to ``k`` pairs, alternating over source files, longest first within each."""
     by_src: dict[str, list[Pair]] = {}
@@ -58,7 +64,7 @@ def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
             ax.set_ylabel(unit)
             ax.grid(alpha=0.3)
             if r == 0:
-                ax.set_title(f"pair {p.pair_id} ({Path(p.source).stem.split('_')[0]})")
+                ax.set_title(f"pair {p.pair_id} ({_source_label(p.source)})")
                 top = float(np.percentile(np.concatenate([obs, sim_fit[c][idx]]), 99.5))
                 ax.set_ylim(0, max(top * 1.3, 5.0))
         axes[1, 0].legend(fontsize=8, loc="best")

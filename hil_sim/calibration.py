@@ -31,6 +31,7 @@ import math
 import multiprocessing
 import sys
 import time
+import zlib
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,7 +77,7 @@ class CalibrationSettings:
     sigma0_estimator: str = "mle"
     popsize: int = 15
     maxiter: int = 150
-    tol: float = 0.002
+    tol: float = 0.0005
     speed_weight: float = 1.0
     bounds: dict[str, tuple[float, float]] = field(default_factory=lambda: dict(DEFAULT_BOUNDS))
     progress: bool = True
@@ -263,7 +264,7 @@ def fit_deterministic(objective: Objective, settings: CalibrationSettings) -> di
     return {
         "z": np.clip(best_z, 0.0, 1.0),
         "objective": best_f,
-        "de": {"objective": float(de.fun), "generations": int(de.nit), "evaluations": int(de.nfev),
+        "de": {"objective": float(de.fun), "generations": int(de.nit), "function_calls": int(de.nfev),
                "converged": bool(de.success), "popsize": settings.popsize * 4, "seconds": round(t_de, 2)},
         "polish": {"objective": float(pol.fun), "iterations": int(pol.nit), "success": bool(pol.success),
                    "seconds": round(time.perf_counter() - t0 - t_de, 2)},
@@ -315,10 +316,11 @@ def batched_newton(objective: Objective, weights: np.ndarray, z0: np.ndarray, it
     Every iteration evaluates a 15-point stencil (value, gradient, full Hessian) around each replicate's point
     and four damped Newton steps, all replicates in one batched call; a replicate stops when no damping
     improves it. The Hessian's eigenvalues are taken in absolute value (saddle-free Newton) so each step is
-    a descent direction. Points stay ``h`` inside the unit box so the stencils fit. Returns (z, value).
+    a descent direction. Near a bound the stencil is shifted ``h`` inside the box (the derivatives are taken
+    there) while the point itself, and every step, may reach the bound. Returns (z, value).
     """
     n_rep = weights.shape[0]
-    z = np.tile(np.clip(z0, h, 1 - h), (n_rep, 1))
+    z = np.tile(np.clip(z0, 0.0, 1.0), (n_rep, 1))
     fval = np.full(n_rep, np.inf)
     active = np.ones(n_rep, dtype=bool)
     offsets = _stencil(h)
@@ -329,11 +331,12 @@ def batched_newton(objective: Objective, weights: np.ndarray, z0: np.ndarray, it
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
-        pts = z[idx][:, None, :] + offsets[None]
-        terms = objective.terms(pts.reshape(-1, 4)).reshape(idx.size, len(offsets), -1)
+        centre = np.clip(z[idx], h, 1 - h)
+        pts = np.concatenate([centre[:, None, :] + offsets[None], z[idx][:, None, :]], axis=1)
+        terms = objective.terms(pts.reshape(-1, 4)).reshape(idx.size, len(offsets) + 1, -1)
         f = np.einsum("bsp,bp->bs", terms, weights[idx]) / wsum[idx, None]
-        f0, fp, fm, fij = f[:, 0], f[:, 1:5], f[:, 5:9], f[:, 9:]
-        fval[idx] = f0
+        f0, fp, fm, fij, fcur = f[:, 0], f[:, 1:5], f[:, 5:9], f[:, 9:15], f[:, 15]
+        fval[idx] = fcur
         grad = (fp - fm) / (2 * h)
         hess = np.zeros((idx.size, 4, 4))
         for i in range(4):
@@ -347,14 +350,14 @@ def batched_newton(objective: Objective, weights: np.ndarray, z0: np.ndarray, it
         cands = []
         for mu in damping:
             coef = np.einsum("bij,bi->bj", vec, grad) / (lam + mu * scale)  # (Q^T g) / (lambda + mu)
-            cands.append(np.clip(z[idx] - np.einsum("bij,bj->bi", vec, coef), h, 1 - h))
+            cands.append(np.clip(z[idx] - np.einsum("bij,bj->bi", vec, coef), 0.0, 1.0))
         cand = np.stack(cands, axis=1)  # (b, 4 damping, 4)
         fc = np.einsum("bsp,bp->bs",
                        objective.terms(cand.reshape(-1, 4)).reshape(idx.size, len(damping), -1),
                        weights[idx]) / wsum[idx, None]
         best = np.argmin(fc, axis=1)
         fbest = fc[np.arange(idx.size), best]
-        improved = fbest < f0 - 1e-10 * np.maximum(np.abs(f0), 1.0)
+        improved = fbest < fcur - 1e-10 * np.maximum(np.abs(fcur), 1.0)
         moved = cand[np.arange(idx.size), best]
         small = np.abs(moved - z[idx]).max(axis=1) < 1e-5
         z[idx[improved]] = moved[improved]
@@ -424,14 +427,16 @@ def split_pairs(pairs: Sequence[Pair], holdout: float, seed: int) -> tuple[list[
     """Train/validation split by pair, stratified by source file, seeded.
 
     Each file gives ``round(holdout * n)`` pairs (at least one when ``holdout > 0`` and the file has two or more)
-    to validation and keeps at least one for training.
+    to validation and keeps at least one for training. Each file's draw is seeded by ``seed`` and the file's
+    name, so a file's validation pairs do not change when other files are added: the validation set of a
+    combined fit is the union of the single-file ones.
     """
-    rng = np.random.default_rng(seed)
     by_source: OrderedDict[str, list[Pair]] = OrderedDict()
     for p in pairs:
         by_source.setdefault(p.source, []).append(p)
     val_ids: set[int] = set()
-    for group in by_source.values():
+    for source, group in by_source.items():
+        rng = np.random.default_rng([seed, zlib.crc32(Path(source).name.encode())])
         n_val = 0 if holdout == 0 or len(group) < 2 else min(max(int(round(holdout * len(group))), 1),
                                                                len(group) - 1)
         for i in rng.permutation(len(group))[:n_val]:

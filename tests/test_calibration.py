@@ -1,0 +1,338 @@
+"""Driver-model calibration (issue 6): synthetic recovery, the batched replay, the CSV boundary, the CLI.
+
+Synthetic pairs are generated from known parameters with the model's own noise, behind leaders whose speed
+oscillates (two sines, different means per pair so that the gaps span the optimal-velocity curve).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+
+from hil_sim.calib_data import Pair, load_pairs, one_step_samples, parse_pair_ids
+from hil_sim.calib_sim import TrajectoryBatch
+from hil_sim.calibration import (CalibrationSettings, Objective, ParamSpace, TrajectoryTerms, batched_newton,
+                                 calibrate, estimate_sigma0, split_pairs)
+from sdhl_runtime.cli import main
+from sdhl_runtime.config import DriverModel, load_driver_params
+from sdhl_runtime.driver_model import mean_acceleration, one_step_loglik, optimal_velocity
+
+DT = 0.1
+TRUE = DriverModel(v0=20.0, beta=1.0, s_c=6.0, alpha=2.0, sigma0=0.25)
+COLUMNS = ["pair_id", "t", "v_leader", "a_leader", "v_follower", "a_follower", "gap"]
+
+
+def _equilibrium_gap(model: DriverModel, v: float) -> float:
+    """Gap at which v_op(gap) = v (bisection; v below the curve's supremum)."""
+    lo, hi = 0.0, 500.0
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if optimal_velocity(model, mid) < v else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+def synthetic_pair(pair_id: int, model: DriverModel, rng: np.random.Generator, seconds: float = 150.0,
+                   v_mean: float = 10.0) -> dict[str, np.ndarray]:
+    n = int(round(seconds / DT)) + 1
+    t = np.arange(n) * DT
+    ph = rng.uniform(0, 2 * np.pi, 2)
+    v_l = np.maximum(v_mean + 4.0 * np.sin(2 * np.pi * t / 45.0 + ph[0]) + 1.5 * np.sin(2 * np.pi * t / 11.0 + ph[1]),
+                     0.0)
+    x_l = np.concatenate(([0.0], np.cumsum(0.5 * (v_l[1:] + v_l[:-1]) * DT)))
+    v = np.empty(n)
+    x = np.empty(n)
+    v[0] = v_l[0]
+    x[0] = -_equilibrium_gap(model, v_l[0])
+    for k in range(n - 1):
+        gap = x_l[k] - x[k]
+        a = float(mean_acceleration(model, v[k], gap)) + model.sigma0 * math.sqrt(max(v[k], 0.0)) * rng.normal(
+            0.0, math.sqrt(DT))
+        v[k + 1] = max(v[k] + DT * a, 0.0)
+        x[k + 1] = x[k] + DT * 0.5 * (v[k] + v[k + 1])
+    return {"pair_id": np.full(n, pair_id), "t": t + 5.0, "v_leader": v_l, "a_leader": np.gradient(v_l, DT),
+            "v_follower": v, "a_follower": np.gradient(v, DT), "gap": x_l - x}
+
+
+def write_csv(path: Path, pairs: list[dict[str, np.ndarray]], columns: list[str] = COLUMNS) -> Path:
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(columns)
+        for p in pairs:
+            for i in range(len(p["t"])):
+                w.writerow([f"{p[c][i]:.6f}" if c != "pair_id" else int(p[c][i]) for c in columns])
+    return path
+
+
+@pytest.fixture(scope="module")
+def synthetic_pairs() -> list[dict[str, np.ndarray]]:
+    rng = np.random.default_rng(7)
+    means = [5.0, 8.0, 11.0, 14.0, 17.0, 7.0, 10.0, 13.0]
+    return [synthetic_pair(100 + i, TRUE, rng, v_mean=m) for i, m in enumerate(means)]
+
+
+@pytest.fixture(scope="module")
+def synthetic_csv(tmp_path_factory: pytest.TempPathFactory, synthetic_pairs: list[dict[str, np.ndarray]]) -> Path:
+    return write_csv(tmp_path_factory.mktemp("calib") / "synthetic.csv", synthetic_pairs)
+
+
+# --- recovery -----------------------------------------------------------------------------------------------
+
+
+def test_recovers_known_parameters(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv])
+    # smooth_s = 0: the synthetic accelerations are white (the model's own noise), smoothing would hide them.
+    settings = CalibrationSettings(holdout=0.25, seed=3, bootstrap=8, workers=1, smooth_s=0.0, v_min=1.0,
+                                   popsize=10, maxiter=80, progress=False)
+    res = calibrate(pairs, settings)
+    d = res.driver
+    # Stated tolerances: 3 % for the optimal-velocity curve, 8 % for beta, 5 % for sigma0. (This seed gives
+    # 0.1 %, 0.2 %, 0.2 %, 0.2 % and 1 %: the replay fit sees the accumulated process noise, and sigma0 the
+    # small error of the fitted mean.)
+    assert d.v0 == pytest.approx(TRUE.v0, rel=0.03)
+    assert d.beta == pytest.approx(TRUE.beta, rel=0.08)
+    assert d.s_c == pytest.approx(TRUE.s_c, rel=0.03)
+    assert d.alpha == pytest.approx(TRUE.alpha, rel=0.03)
+    assert d.sigma0 == pytest.approx(TRUE.sigma0, rel=0.05)
+    for name, (lo, hi) in res.ci95.items():
+        assert lo <= getattr(d, name) * 1.05 and hi >= getattr(d, name) * 0.95, name
+    val = res.validation
+    assert val is not None
+    assert val["fitted"]["gap_rmse"] < val["paper"]["gap_rmse"]
+    assert val["fitted"]["nll_per_step"] < val["paper"]["nll_per_step"]
+    assert 0.85 <= val["fitted"]["coverage90"] <= 0.95
+    assert 0.42 <= val["fitted"]["coverage50"] <= 0.58
+
+
+def test_sigma0_closed_form_is_the_likelihood_maximum(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv])
+    samples = one_step_samples(pairs, 0.0, 1.0)
+    theta = np.array([TRUE.v0, TRUE.beta, TRUE.s_c, TRUE.alpha])
+    closed = estimate_sigma0(theta, samples, DT, "mle")
+
+    def nll(s: float) -> float:
+        model = DriverModel(v0=TRUE.v0, beta=TRUE.beta, s_c=TRUE.s_c, alpha=TRUE.alpha, sigma0=s)
+        return -float(one_step_loglik(model, samples.v, samples.gap, samples.a_next, DT).sum())
+
+    best = minimize_scalar(nll, bounds=(0.01, 2.0), method="bounded", options={"xatol": 1e-7})
+    assert closed == pytest.approx(best.x, rel=1e-4)
+    assert closed == pytest.approx(TRUE.sigma0, rel=0.05)
+    cov = estimate_sigma0(theta, samples, DT, "coverage90")
+    assert cov == pytest.approx(TRUE.sigma0, rel=0.08)  # Gaussian residuals: both estimators agree
+
+
+# --- the batched replay -----------------------------------------------------------------------------------
+
+
+def _replay_reference(p: Pair, m: DriverModel) -> tuple[np.ndarray, np.ndarray]:
+    """Scalar loop of the documented update, independent of the batched implementation."""
+    r_leader = p.leader_rear_position()
+    v = np.empty(p.n)
+    x = np.empty(p.n)
+    v[0], x[0] = p.v_follower[0], 0.0
+    for k in range(p.n - 1):
+        a = m.beta * (m.v0 / 2 * (math.tanh((r_leader[k] - x[k]) / m.s_c - m.alpha) + math.tanh(m.alpha)) - v[k])
+        v[k + 1] = max(v[k] + p.dt * a, 0.0)
+        x[k + 1] = x[k] + p.dt * 0.5 * (v[k] + v[k + 1])
+    return v, r_leader - x
+
+
+def test_batched_replay_matches_scalar_reference(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv])[:3]
+    # pairs of different lengths, so the shrinking of the batch is exercised
+    pairs = [pairs[0], Pair(**{**pairs[1].__dict__, **{k: getattr(pairs[1], k)[:700] for k in
+                                                        ("t", "v_leader", "v_follower", "gap", "a_leader",
+                                                         "a_follower")}}), pairs[2]]
+    models = [TRUE, DriverModel(), DriverModel(v0=30.0, beta=0.3, s_c=12.0, alpha=0.5)]
+    theta = np.array([[m.v0, m.beta, m.s_c, m.alpha] for m in models])
+    batch = TrajectoryBatch(pairs)
+    err = batch.errors(theta)
+    for i, m in enumerate(models):
+        traces = batch.simulate(theta[i])
+        for j, p in enumerate(pairs):
+            v_ref, g_ref = _replay_reference(p, m)
+            np.testing.assert_allclose(traces[j][0], v_ref, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(traces[j][1], g_ref, rtol=0, atol=1e-9)
+            assert err.gap_sq[i, j] == pytest.approx(float(((g_ref - p.gap)[1:] ** 2).sum()), rel=1e-9)
+            assert err.speed_sq[i, j] == pytest.approx(float(((v_ref - p.v_follower)[1:] ** 2).sum()), rel=1e-9)
+            assert err.collision[i, j] == pytest.approx(float(np.maximum(-g_ref[1:], 0).sum()), abs=1e-9)
+
+
+def test_process_pool_gives_the_same_terms(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv])[:4]
+    space = ParamSpace(CalibrationSettings().bounds)
+    z = np.random.default_rng(0).uniform(0.1, 0.9, (6, 4))
+    local = Objective(TrajectoryTerms(pairs, 1.0), space, workers=1).terms(z)
+    pooled = Objective(TrajectoryTerms(pairs, 1.0), space, workers=2, pairs=pairs)
+    try:
+        np.testing.assert_allclose(pooled.terms(z), local, rtol=1e-12)
+    finally:
+        pooled.close()
+
+
+class _QuadraticTerms:
+    """Per-pair terms (z - c_p)^T A (z - c_p): a re-weighted sum is minimised at the weighted mean of c_p."""
+
+    def __init__(self, centres: np.ndarray) -> None:
+        self.centres = centres
+        self.a = np.array([[2.0, 0.5, 0, 0], [0.5, 1.0, 0, 0], [0, 0, 3.0, 0], [0, 0, 0, 0.5]])
+
+    def terms(self, z: np.ndarray) -> np.ndarray:
+        d = z[:, None, :] - self.centres[None, :, :]
+        return np.einsum("mpi,ij,mpj->mp", d, self.a, d)
+
+
+def test_batched_newton_refits_every_replicate_including_at_bounds() -> None:
+    rng = np.random.default_rng(1)
+    centres = rng.uniform(0.2, 0.8, (5, 4))
+    centres[:, 3] = 1.3  # the optimum of the last coordinate lies outside the box: the refit must reach 1
+    weights = rng.integers(0, 3, (6, 5)).astype(float) + np.eye(6, 5)
+    z, _ = batched_newton(_QuadraticTerms(centres), weights, np.full(4, 0.5), iters=10)  # type: ignore[arg-type]
+    # With the last coordinate at its bound and A block-diagonal, the others sit at the weighted mean.
+    expected = weights @ centres / weights.sum(axis=1, keepdims=True)
+    np.testing.assert_allclose(z[:, :3], expected[:, :3], atol=1e-4)
+    np.testing.assert_allclose(z[:, 3], 1.0)
+
+
+def test_split_is_by_pair_stratified_and_seeded(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv])
+    train, val = split_pairs(pairs, 0.25, 0)
+    assert len(val) == 2 and len(train) == 6
+    assert not {p.pair_id for p in train} & {p.pair_id for p in val}
+    assert [p.pair_id for p in split_pairs(pairs, 0.25, 0)[1]] == [p.pair_id for p in val]
+    assert split_pairs(pairs, 0.0, 0)[1] == []
+
+
+# --- loading ------------------------------------------------------------------------------------------------
+
+
+def test_load_pairs_selects_and_validates(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv], [103, 101])
+    assert [p.pair_id for p in pairs] == [103, 101]
+    p = pairs[0]
+    assert p.dt == pytest.approx(DT)
+    assert p.n == len(p.t) == len(p.gap) == len(p.v_leader)
+    assert np.all(np.isfinite(p.gap)) and p.gap.min() >= 0
+    np.testing.assert_allclose(p.leader_rear_position()[0], p.gap[0])
+    assert parse_pair_ids("2-4, 6,46-47") == [2, 3, 4, 6, 46, 47]
+
+
+def _bad(tmp_path: Path, name: str, pairs: list[dict[str, np.ndarray]], columns: list[str] = COLUMNS) -> Path:
+    return write_csv(tmp_path / name, pairs, columns)
+
+
+def _cli_error(capsys: pytest.CaptureFixture[str], argv: list[str]) -> str:
+    rc = main(["calibrate", "--no-progress", *argv])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+@pytest.fixture()
+def one_pair(synthetic_pairs: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
+    return {k: v[:400].copy() for k, v in synthetic_pairs[1].items()}
+
+
+def test_missing_column_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                one_pair: dict[str, np.ndarray]) -> None:
+    path = _bad(tmp_path, "nogap.csv", [one_pair], [c for c in COLUMNS if c != "gap"])
+    line = _cli_error(capsys, ["--data", str(path), "--out", str(tmp_path / "p.json")])
+    assert "column gap" in line and "missing" in line
+
+
+def test_time_not_monotonic_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                    one_pair: dict[str, np.ndarray]) -> None:
+    one_pair["t"][200], one_pair["t"][201] = one_pair["t"][201], one_pair["t"][200]
+    line = _cli_error(capsys, ["--data", str(_bad(tmp_path, "t.csv", [one_pair])), "--out", str(tmp_path / "p.json")])
+    assert "pair 101" in line and "column t" in line and "not increasing" in line
+
+
+def test_nan_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], one_pair: dict[str, np.ndarray]) -> None:
+    one_pair["v_follower"][17] = np.nan
+    line = _cli_error(capsys, ["--data", str(_bad(tmp_path, "nan.csv", [one_pair])), "--out", str(tmp_path / "p.json")])
+    assert "column v_follower" in line and "NaN" in line and "pair 101" in line
+
+
+def test_speeds_in_kmh_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                              one_pair: dict[str, np.ndarray]) -> None:
+    fast = {**one_pair, "v_leader": one_pair["v_leader"] * 3.6 + 30.0, "v_follower": one_pair["v_follower"] * 3.6}
+    line = _cli_error(capsys, ["--data", str(_bad(tmp_path, "kmh.csv", [fast])), "--out", str(tmp_path / "p.json")])
+    assert "km/h" in line and "v_leader" in line
+    # Slow traffic in km/h stays below 50 "m/s": the gap-rate consistency check catches it.
+    slow = {**one_pair, "v_leader": one_pair["v_leader"] * 3.6, "v_follower": one_pair["v_follower"] * 3.6}
+    assert slow["v_leader"].max() < 50
+    line = _cli_error(capsys, ["--data", str(_bad(tmp_path, "kmh2.csv", [slow])), "--out", str(tmp_path / "p.json")])
+    assert "km/h" in line and "pair 101" in line
+
+
+def test_empty_file_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    empty = tmp_path / "empty.csv"
+    empty.write_text("")
+    line = _cli_error(capsys, ["--data", str(empty), "--out", str(tmp_path / "p.json")])
+    assert "empty file" in line
+    header_only = tmp_path / "header.csv"
+    header_only.write_text(",".join(COLUMNS) + "\n")
+    assert "empty file" in _cli_error(capsys, ["--data", str(header_only), "--out", str(tmp_path / "p.json")])
+
+
+def test_unknown_pair_id_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str], synthetic_csv: Path) -> None:
+    line = _cli_error(capsys, ["--data", str(synthetic_csv), "--pairs", "101,999", "--out", str(tmp_path / "p.json")])
+    assert "--pairs" in line and "999" in line and "100-107" in line
+
+
+def test_missing_file_and_bad_options_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                             synthetic_csv: Path) -> None:
+    assert "not found" in _cli_error(capsys, ["--data", str(tmp_path / "nope.csv")])
+    assert "--holdout" in _cli_error(capsys, ["--data", str(synthetic_csv), "--holdout", "1.5"])
+
+
+# --- the CLI end to end ---------------------------------------------------------------------------------
+
+
+def test_cli_writes_params_that_load_driver_params_accepts(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                                           synthetic_csv: Path) -> None:
+    out = tmp_path / "params.json"
+    plots = tmp_path / "plots"
+    rc = main(["calibrate", "--data", str(synthetic_csv), "--pairs", "100-105", "--out", str(out), "--json",
+               "--plot", str(plots), "--maxiter", "8", "--popsize", "6", "--bootstrap", "3", "--workers", "1",
+               "--smooth", "0"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    printed = json.loads(captured.out)
+    stored = json.loads(out.read_text())
+    assert printed == stored
+    assert set(stored) == {"driver", "ci95", "fit", "validation"}
+    assert set(stored["driver"]) == {"v0", "beta", "s_c", "alpha", "sigma0"}
+    assert set(stored["ci95"]) == set(stored["driver"])
+    assert stored["fit"]["method"] == "de"
+    assert set(stored["validation"]) >= {"fitted", "paper", "pairs"}
+    for side in ("fitted", "paper"):
+        assert set(stored["validation"][side]) >= {"gap_rmse", "speed_rmse", "nll_per_step", "coverage50",
+                                                   "coverage90"}
+    config = load_driver_params(out)
+    assert config.driver.beta == pytest.approx(stored["driver"]["beta"])
+    assert config.driver.sigma0 == pytest.approx(stored["driver"]["sigma0"])
+    assert config.driver.intervals == DriverModel().intervals
+    pngs = sorted(plots.glob("*.png"))
+    assert [p.name for p in pngs] == ["replay_gap_speed.png", "residuals.png"]
+    assert all(p.stat().st_size > 10_000 for p in pngs)
+
+
+def test_cli_method_mle_gives_the_one_step_fit(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                               synthetic_csv: Path) -> None:
+    out = tmp_path / "mle.json"
+    rc = main(["calibrate", "--data", str(synthetic_csv), "--method", "mle", "--out", str(out), "--bootstrap", "0",
+               "--maxiter", "60", "--popsize", "8", "--smooth", "0", "--no-progress", "--holdout", "0"])
+    assert rc == 0, capsys.readouterr().err
+    stored = json.loads(out.read_text())
+    assert stored["validation"] is None and stored["ci95"] == {}
+    # Synthetic data follow the model exactly, so the one-step MLE is consistent here too.
+    assert stored["driver"]["beta"] == pytest.approx(TRUE.beta, rel=0.15)
+    assert stored["driver"]["sigma0"] == pytest.approx(TRUE.sigma0, rel=0.05)
