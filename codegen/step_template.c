@@ -97,7 +97,7 @@ typedef struct {
     /* per iteration: 1/s of every constraint; per hinge row 1/(d1 + d2) and d1/(d1 + d2), d = lam/s */
     double inv_s[NCON_MAX], inv_d12[NMAX], frac1[NMAX];
     double dU[N_H], dt_[NMAX], rdU[N_H], rdt[NMAX], rd_scale;
-    double K[N_H * N_H], rhs[N_H], zd[N_H];
+    double K[N_H * N_H], K_inv_diag[N_H], rhs[N_H], zd[N_H];
     double ds_aff[NCON_MAX], dlam_aff[NCON_MAX];
     const double *cond_arg[3];
     double *cond_res[2];
@@ -432,35 +432,38 @@ static void depth_dots(const double *u, int n, double *zd) {
     for (d = 1; d <= N_H; ++d) zd[d - 1] = GAP_ROW_NONZERO[d - 1] ? gap_dot(d, u, n) : 0.0;
 }
 
-/* in-place Cholesky of the n x n (row-major, stride N_H) matrix; 0 on success */
-static int cholesky(double *K, int n) {
+/* In-place Cholesky of the n x n (row-major, stride N_H) matrix, and the reciprocals of its diagonal (the
+ * solves then multiply: they run two or three times per iteration); 0 on success. */
+static int cholesky(double *K, double *inv_diag, int n) {
     int i, j, k;
     for (j = 0; j < n; ++j) {
-        double dsum = K[j * N_H + j];
+        double dsum = K[j * N_H + j], inv;
         for (k = 0; k < j; ++k) dsum -= K[j * N_H + k] * K[j * N_H + k];
         if (!(dsum > 0.0)) return 1;
         dsum = sqrt(dsum);
         K[j * N_H + j] = dsum;
+        inv = 1.0 / dsum;
+        inv_diag[j] = inv;
         for (i = j + 1; i < n; ++i) {
             double acc = K[i * N_H + j];
             for (k = 0; k < j; ++k) acc -= K[i * N_H + k] * K[j * N_H + k];
-            K[i * N_H + j] = acc / dsum;
+            K[i * N_H + j] = acc * inv;
         }
     }
     return 0;
 }
 
-static void chol_solve(const double *L, int n, double *b) {
+static void chol_solve(const double *L, const double *inv_diag, int n, double *b) {
     int i, k;
     for (i = 0; i < n; ++i) {
         double acc = b[i];
         for (k = 0; k < i; ++k) acc -= L[i * N_H + k] * b[k];
-        b[i] = acc / L[i * N_H + i];
+        b[i] = acc * inv_diag[i];
     }
     for (i = n - 1; i >= 0; --i) {
         double acc = b[i];
         for (k = i + 1; k < n; ++k) acc -= L[k * N_H + i] * b[k];
-        b[i] = acc / L[i * N_H + i];
+        b[i] = acc * inv_diag[i];
     }
 }
 
@@ -529,7 +532,7 @@ static int factor(ws_t *w) {
             for (c = 0; c < n; ++c) w->K[r * N_H + c] += wd * hr * GAP_ROW[d - 1][c];
         }
     }
-    return cholesky(w->K, n);
+    return cholesky(w->K, w->K_inv_diag, n);
 }
 
 /* Solve the Newton system for complementarity residual rc (rp, rd from residuals()); fills dU, dt_, ds, dlam. */
@@ -557,7 +560,7 @@ static void newton(ws_t *w, const double *rc, double *ds, double *dlam) {
         for (k = 0; k < n; ++k) w->rhs[k] += acc * GAP_ROW[d - 1][k];
     }
     memcpy(w->dU, w->rhs, sizeof(double) * (size_t)n);
-    chol_solve(w->K, n, w->dU);
+    chol_solve(w->K, w->K_inv_diag, n, w->dU);
     depth_dots(w->dU, n, w->zd);
     for (d = 1; d <= N_H; ++d) {
         const int j1 = w->h_start[d];
@@ -604,9 +607,9 @@ static int solve_qp(ws_t *w, int *iters) {
     double gscale = 1.0 + norm_inf(w->g, n);
     /* start: U at the clamped unconstrained minimiser, pulled 10 % inside the box */
     for (k = 0; k < n; ++k) for (j = 0; j < n; ++j) w->K[k * N_H + j] = w->H[k * N_H + j];
-    if (cholesky(w->K, n)) return ST_NUMERICAL;
+    if (cholesky(w->K, w->K_inv_diag, n)) return ST_NUMERICAL;
     for (k = 0; k < n; ++k) w->U[k] = -w->g[k];
-    chol_solve(w->K, n, w->U);
+    chol_solve(w->K, w->K_inv_diag, n, w->U);
     for (k = 0; k < n; ++k) {
         double margin = 0.1 * (AMAX - AMIN);
         w->U[k] = clampd(w->U[k], AMIN + margin, AMAX - margin);
