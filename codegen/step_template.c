@@ -98,6 +98,7 @@ typedef struct {
     double inv_s[NCON_MAX], inv_d12[NMAX], frac1[NMAX];
     double dU[N_H], dt_[NMAX], rdU[N_H], rdt[NMAX], rd_scale;
     double K[N_H * N_H], K_inv_diag[N_H], rhs[N_H], zd[N_H];
+    int h_len[N_H];
     double ds_aff[NCON_MAX], dlam_aff[NCON_MAX];
     const double *cond_arg[3];
     double *cond_res[2];
@@ -419,17 +420,29 @@ static void condense(ws_t *w) {
 
 /* ---------------------------------------------------------------- interior-point QP */
 
-static double gap_dot(int d, const double *u, int n) {
+/* h_len[d-1]: how many leading inputs h_d depends on (the actuator lag delays each input's effect on the gap by
+ * two steps, so h_d has d - 2 nonzeros); every product with h_d stops there. */
+static void gap_row_lengths(ws_t *w, int n) {
+    int d, k;
+    for (d = 1; d <= N_H; ++d) {
+        int len = 0;
+        for (k = 0; k < n; ++k)
+            if (GAP_ROW[d - 1][k] != 0.0) len = k + 1;
+        w->h_len[d - 1] = len;
+    }
+}
+
+static double gap_dot(const ws_t *w, int d, const double *u) {
     double acc = 0.0;
     int k;
-    for (k = 0; k < n; ++k) acc += GAP_ROW[d - 1][k] * u[k];
+    for (k = 0; k < w->h_len[d - 1]; ++k) acc += GAP_ROW[d - 1][k] * u[k];
     return acc;
 }
 
 /* zd[d-1] = h_d . u for every depth: the hinge rows of one depth share h_d, so each product is computed once */
-static void depth_dots(const double *u, int n, double *zd) {
+static void depth_dots(const ws_t *w, const double *u, double *zd) {
     int d;
-    for (d = 1; d <= N_H; ++d) zd[d - 1] = GAP_ROW_NONZERO[d - 1] ? gap_dot(d, u, n) : 0.0;
+    for (d = 1; d <= N_H; ++d) zd[d - 1] = gap_dot(w, d, u);
 }
 
 /* In-place Cholesky of the n x n (row-major, stride N_H) matrix, and the reciprocals of its diagonal (the
@@ -482,7 +495,7 @@ static void residuals(ws_t *w) {
         w->rd_scale = maxd(w->rd_scale, maxd(w->lam[ob + r], w->lam[ou + r]));
         w->rdU[r] = w->g[r] + acc - w->lam[ob + r] + w->lam[ou + r];
     }
-    depth_dots(w->U, n, w->zd);
+    depth_dots(w, w->U, w->zd);
     for (d = 1; d <= N_H; ++d) {
         const int j1 = w->h_start[d];
         const double z = w->zd[d - 1];
@@ -494,7 +507,7 @@ static void residuals(ws_t *w) {
             w->rp[nh + j] = w->t[j] - w->s[nh + j];
         }
         if (j1 > w->h_start[d - 1])
-            for (k = 0; k < n; ++k) {
+            for (k = 0; k < w->h_len[d - 1]; ++k) {
                 w->rdU[k] += lsum * GAP_ROW[d - 1][k];
                 w->rd_scale = maxd(w->rd_scale, fabs(lsum * GAP_ROW[d - 1][k]));
             }
@@ -526,10 +539,9 @@ static int factor(ws_t *w) {
             w->frac1[j] = d1 * inv;
             wd += d2 * w->frac1[j];
         }
-        for (r = 0; r < n; ++r) {
-            double hr = GAP_ROW[d - 1][r];
-            if (hr == 0.0) continue;
-            for (c = 0; c < n; ++c) w->K[r * N_H + c] += wd * hr * GAP_ROW[d - 1][c];
+        for (r = 0; r < w->h_len[d - 1]; ++r) {
+            double whr = wd * GAP_ROW[d - 1][r];
+            for (c = 0; c < w->h_len[d - 1]; ++c) w->K[r * N_H + c] += whr * GAP_ROW[d - 1][c];
         }
     }
     return cholesky(w->K, w->K_inv_diag, n);
@@ -557,11 +569,11 @@ static void newton(ws_t *w, const double *rc, double *ds, double *dlam) {
             acc += rho1 + w->frac1[j] * rhs_t;
             w->dt_[j] = rhs_t; /* stash; completed after dU is known */
         }
-        for (k = 0; k < n; ++k) w->rhs[k] += acc * GAP_ROW[d - 1][k];
+        for (k = 0; k < w->h_len[d - 1]; ++k) w->rhs[k] += acc * GAP_ROW[d - 1][k];
     }
     memcpy(w->dU, w->rhs, sizeof(double) * (size_t)n);
     chol_solve(w->K, w->K_inv_diag, n, w->dU);
-    depth_dots(w->dU, n, w->zd);
+    depth_dots(w, w->dU, w->zd);
     for (d = 1; d <= N_H; ++d) {
         const int j1 = w->h_start[d];
         const double hdu = w->zd[d - 1];
@@ -618,7 +630,7 @@ static int solve_qp(ws_t *w, int *iters) {
         w->lam[ob + k] = gscale;
         w->lam[ou + k] = gscale;
     }
-    depth_dots(w->U, n, w->zd);
+    depth_dots(w, w->U, w->zd);
     for (d = 1; d <= N_H; ++d) {
         for (j = w->h_start[d - 1]; j < w->h_start[d]; ++j) {
             double z = w->zd[d - 1] + w->h_off[j];
@@ -699,7 +711,7 @@ static double objective(ws_t *w) {
         for (c = 0; c < n; ++c) acc += w->H[r * N_H + c] * w->U[c];
         J += 0.5 * w->U[r] * acc + w->g[r] * w->U[r];
     }
-    depth_dots(w->U, n, w->zd);
+    depth_dots(w, w->U, w->zd);
     for (d = 1; d <= N_H; ++d)
         for (j = w->h_start[d - 1]; j < w->h_start[d]; ++j) {
             double z = w->zd[d - 1] + w->h_off[j];
@@ -732,6 +744,7 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     aggregate(w);
     condense(w);
     w->n_u = w->depth_max; /* inputs at depths no node reaches are dropped: H is positive definite on the rest */
+    gap_row_lengths(w, w->n_u);
     t2 = now_us();
     status = w->n_u > 0 ? solve_qp(w, &iters) : ST_OK;
     t3 = now_us();
