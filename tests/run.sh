@@ -9,6 +9,6 @@ fi
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
 .venv/bin/sdhl generate
 .venv/bin/python -m pytest -q -m "not vcan" "$@"
-if [ -x tests/vcan/run_in_vm.sh ]; then
-  tests/vcan/run_in_vm.sh .venv/bin/python -m pytest -q -m vcan -p no:cacheprovider
-fi
+# Only the modules with vcan tests are collected: imports are slow under emulation.
+SDHL_VM_TIMEOUT=${SDHL_VM_TIMEOUT:-2400} tests/vcan/run_in_vm.sh .venv/bin/python -m pytest -q -m vcan \
+  -p no:cacheprovider -p no:hypothesispytest tests/test_vcan_smoke.py tests/test_sil.py
