@@ -13,6 +13,19 @@ Each step ``n`` (time ``t = n * dt``):
 The simulator reaches the controllers only through these frames. Lock-step is the default; ``realtime``
 paces the loop by absolute monotonic deadlines. Sensor values beyond a signal's DBC range saturate there
 (a radar's maximum range, say), as a real sensor does.
+
+Faults (``SilOptions.faults``, a :class:`hil_sim.faults.FaultSchedule`) act between the senders and the bus, on the
+sensor values, on the plant's actuator lag and on a node's compiled solver call; what the nodes reveal of them
+(rejections, fault flags, mode changes, lost frames, actuator alarms) is recorded as *evidence* per step, and
+``metrics["faults"]`` gives each fault's detection latency. Every ``AccelCommand`` on the bus is checked against
+the command bounds (``commands_out_of_bounds``).
+
+Nothing is lost when a run ends early: ``can.log`` and ``trajectories.csv`` are written as the run goes (flushed
+each step), ``metrics.json`` says ``"partial": true`` from the start until the run completes. In the main thread,
+SIGINT and SIGTERM end the run at the next step boundary (a second signal interrupts at once) and ``run()`` returns
+the partial result (if SIGTERM had its default disposition, it is delivered again once the files are written, so
+the process still ends); an exception in a node is caught, counted (``node_exceptions``) and ends the run as
+partial, with the error named in ``metrics["error"]``; it is then raised as :class:`NodeError`.
 """
 
 from __future__ import annotations
@@ -20,25 +33,30 @@ from __future__ import annotations
 import csv
 import json
 import math
+import os
+import signal
+import threading
 import time
 import uuid
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import IO, Any, Callable, Iterable, Sequence
 
 import can
 import numpy as np
 
 import can_dbc
 from can_dbc import AccelCommand, EgoRangeRate, EgoSensors, LeaderPosition, LeaderRadar, LeaderState, Mode
-from can_dbc import VehiclePosition, VehicleState
+from can_dbc import Fault, VehiclePosition, VehicleState
 from sdhl_runtime.config import SdhlConfig
 from sdhl_runtime.errors import ConfigError, SdhlError
-from sdhl_runtime.node import ControllerNode
+from sdhl_runtime.node import ControllerNode, NodeTiming
+from sdhl_runtime.plausibility import PlausibilityLimits
 from sdhl_runtime.runner import LockstepRunner, drain
 from sdhl_runtime.solver import DEFAULT_BUILD_DIR, Controller
 
+from .faults import FaultInjector, FaultSchedule
 from .metrics import summarize
 from .profiles import PiecewiseAccelProfile
 from .world import TRAJECTORY_COLUMNS, World
@@ -51,8 +69,25 @@ _GAP_MAX = 300.0
 _RATE_ABS = 40.0
 
 
+# Fault flags that reveal a fault (FRAME_REJECTED duplicates the rejections, which are recorded by reason).
+_EVIDENCE_FLAGS = tuple(f for f in Fault if f and f is not Fault.FRAME_REJECTED)
+_COMMAND_RESOLUTION = 0.005  # half the 0.01 m/s^2 step of AccelDesired
+
+
 def _sat(x: float, lo: float, hi: float) -> float:
     return min(max(x, lo), hi)
+
+
+class NodeError(SdhlError):
+    """A controller node raised inside a step; the run ended there (its files are written, marked partial)."""
+
+    exit_code = 1
+
+    def __init__(self, follower: int, t: float, error: BaseException) -> None:
+        self.follower = follower
+        self.t = t
+        self.error = error
+        super().__init__(f"follower {follower}'s node raised {type(error).__name__} at t = {t:.1f} s: {error}")
 
 
 @dataclass
@@ -75,6 +110,15 @@ class SilOptions:
     # and a scheduled event list; see hil_sim.faults (issue 7)
     frame_filter: Callable[[float, can.Message], Iterable[can.Message]] | None = None
     on_step: Callable[[int, "SilRun"], None] | None = None
+    faults: FaultSchedule | None = None  # applied by a hil_sim.faults.FaultInjector seeded with ``seed``
+    # value-level hook: (t, vehicle, sensors) -> sensors, vehicle 0 the leader (LeaderSensors), k follower k
+    sensor_filter: Callable[[float, int, Any], Any] | None = None
+    plant_tau_a: float | Sequence[float] | None = None  # the followers' true actuator lag (default: the model's)
+    # a solve slower than this (wall clock, or as reported by an injected solver_timeout) is discarded as a solver
+    # failure; off by default, so that a lock-step run does not depend on the load of the machine
+    solve_timeout_ms: float | None = None
+    plausibility: PlausibilityLimits | None = None  # the nodes' plausibility limits (default: PlausibilityLimits())
+    handle_signals: bool = True  # SIGINT/SIGTERM end the run at a step boundary (main thread only)
 
     def __post_init__(self) -> None:
         if self.bus not in BUSES:
@@ -83,6 +127,12 @@ class SilOptions:
             raise ConfigError("--followers", f"must be in 1..{can_dbc.MAX_FOLLOWERS}, got {self.n_followers}")
         if not (math.isfinite(self.budget_ms) and self.budget_ms > 0):
             raise ConfigError("--budget-ms", f"must be > 0, got {self.budget_ms}")
+        timeout = self.solve_timeout_ms
+        if timeout is not None and not (math.isfinite(timeout) and timeout > 0):
+            raise ConfigError("solve_timeout_ms", f"must be > 0, got {self.solve_timeout_ms}")
+        if self.faults is not None and not isinstance(self.faults, FaultSchedule):
+            raise ConfigError("--faults", f"must be a FaultSchedule (hil_sim.faults.load_schedule), got "
+                                          f"{type(self.faults).__name__}")
 
 
 @dataclass
@@ -92,6 +142,7 @@ class SilResult:
     metrics_json: Path | None
     can_log: Path | None
     partial: bool
+    error: str | None = None  # what ended a partial run ("KeyboardInterrupt", "NodeError: ...")
 
 
 def open_bus(kind: str, channel: str | None) -> can.BusABC:
@@ -110,7 +161,7 @@ class SilRun:
         self.options = o = options
         self.config = o.config.with_controller(o.controller)
         self.world = World(o.profile, o.n_followers, config=self.config, seed=o.seed, duration=o.duration,
-                           leader_gap=o.leader_gap)
+                           leader_gap=o.leader_gap, plant_tau_a=o.plant_tau_a)
         self.dt_ns = round(self.config.vehicle.dt * 1e9)
         channel = o.channel if o.channel is not None else (
             f"sdhl-sil-{uuid.uuid4().hex[:8]}" if o.bus == "virtual" else "vcan0")
@@ -123,9 +174,11 @@ class SilRun:
         shared = Controller(self.config, build_dir=o.build_dir)  # loads + checks the library once
         self.nodes: list[ControllerNode] = []
         self.runners: list[LockstepRunner] = []
+        timing = NodeTiming(period_ns=self.dt_ns, budget_ns=round(o.budget_ms * 1e6),
+                            solve_timeout_ns=None if o.solve_timeout_ms is None else round(o.solve_timeout_ms * 1e6))
         for k in range(1, o.n_followers + 1):
             ctrl = shared if k == 1 else Controller(self.config, build_dir=o.build_dir)
-            node = ControllerNode(k, controller=ctrl)
+            node = ControllerNode(k, controller=ctrl, timing=timing, plausibility=o.plausibility)
             self.nodes.append(node)
             self.runners.append(LockstepRunner(node, self._open(), budget_ns=round(o.budget_ms * 1e6),
                                                quiet_s=quiet))
@@ -137,6 +190,24 @@ class SilRun:
         self.depths: list[int] = []
         self.log_frames = 0
         self._log_writer: Any = None
+        self._csv: IO[str] | None = None
+        self._csv_writer: Any = None
+        self._rows_written = 0
+        self.commands_checked = 0
+        self.commands_out_of_bounds: list[dict[str, Any]] = []
+        self.node_exceptions = 0
+        # (t, follower, what): rejections by reason, fault flags, mode changes, lost frames, actuator alarms and
+        # missed commands, as the nodes (and the actuators) reveal them; see hil_sim.faults.FaultInjector.report
+        self.evidence: list[tuple[float, int, str]] = []
+        self._seen: dict[int, tuple[dict[str, int], int, int, str]] = {
+            n.k: ({}, 0, 0, n.mode.name) for n in self.nodes}
+        self.result: SilResult | None = None
+        self._stop_signal: int | None = None
+        self._finishing = False
+        self.injector: FaultInjector | None = None
+        if o.faults is not None:
+            self.injector = FaultInjector(o.faults, dt=self.config.vehicle.dt, n_followers=o.n_followers, seed=o.seed)
+            self.injector.attach(self)
 
     def _open(self) -> can.BusABC:
         bus = open_bus(self.options.bus, self.channel)
@@ -145,16 +216,24 @@ class SilRun:
 
     # -- the vehicles' side -----------------------------------------------------------------------------------
 
-    def vehicle_frames(self) -> list[can.Message]:
+    def _sensed(self, t: float, vehicle: int, values: Any) -> Any:
+        if self.injector is not None:
+            values = self.injector.sensors(t, vehicle, values)
+        if self.options.sensor_filter is not None:
+            values = self.options.sensor_filter(t, vehicle, values)
+        return values
+
+    def vehicle_frames(self, t: float | None = None) -> list[can.Message]:
         w, enc = self.world, self.encoder
-        ls = w.leader_sensors()
+        t = w.t if t is None else t
+        ls = self._sensed(t, 0, w.leader_sensors())
         out = [
             enc.encode(LeaderState(_sat(ls.speed, 0, _SPEED_MAX), _sat(ls.accel, -_ACCEL_ABS, _ACCEL_ABS))),
             enc.encode(LeaderRadar(_sat(ls.radar_gap, 0, _GAP_MAX), _sat(ls.radar_range_rate, -_RATE_ABS, _RATE_ABS))),
             enc.encode(LeaderPosition(ls.position)),
         ]
         for k in range(1, w.n_followers + 1):
-            fs = w.follower_sensors(k)
+            fs = self._sensed(t, k, w.follower_sensors(k))
             v = _sat(fs.speed, 0, _SPEED_MAX)
             a = _sat(fs.accel, -_ACCEL_ABS, _ACCEL_ABS)
             out += [
@@ -173,6 +252,11 @@ class SilRun:
                 self.sim_rejected[exc.reason] += 1
                 continue
             m = d.message
+            if isinstance(m, AccelCommand):
+                self.commands_checked += 1
+                vmin, vmax = self.config.vehicle.a_min, self.config.vehicle.a_max
+                if not vmin - _COMMAND_RESOLUTION <= m.accel <= vmax + _COMMAND_RESOLUTION:
+                    self.commands_out_of_bounds.append({"t": self.world.t, "follower": m.index, "accel": m.accel})
             if isinstance(m, AccelCommand) and m.index in self.commands:
                 self.commands[m.index] = m.accel
                 self.modes[m.index] = Mode(m.mode).name
@@ -184,6 +268,41 @@ class SilRun:
             msg.channel = "vcan0" if self.options.bus == "socketcan" else "sil0"
             self._log_writer.on_message_received(msg)
             self.log_frames += 1
+        log_file = getattr(self._log_writer, "file", None)
+        if log_file is not None:
+            log_file.flush()  # an interrupted or killed run still leaves every completed step in the log
+
+    def _write_rows(self, final: bool = False) -> None:
+        """Append the trajectory rows that are complete (every row but the current one, or all when final)."""
+        if self._csv_writer is None:
+            return
+        stop = self.world.step_index + (1 if final else 0)
+        for row in self.world.rows(self._rows_written, stop):
+            self._csv_writer.writerow(_format_row(row))
+        self._rows_written = max(self._rows_written, stop)
+        assert self._csv is not None
+        self._csv.flush()
+
+    def _record_evidence(self, t: float, missed: Iterable[int]) -> None:
+        ev = self.evidence
+        for node in self.nodes:
+            k, st = node.k, node.stats
+            rejected, gaps, alarms, mode = self._seen[k]
+            for reason, count in st.rejected.items():
+                if count > rejected.get(reason, 0):
+                    ev.append((t, k, f"rejected:{reason}"))
+            if st.counter_gaps > gaps:
+                ev.append((t, k, "frames_lost"))
+            if st.actuator_alarms > alarms:
+                ev.append((t, k, "actuator_mismatch"))
+            for flag in _EVIDENCE_FLAGS:
+                if flag & node.faults:
+                    ev.append((t, k, f"flag:{flag.name}"))
+            if node.mode.name != mode:
+                ev.append((t, k, f"mode:{node.mode.name}"))
+            self._seen[k] = (dict(st.rejected), st.counter_gaps, st.actuator_alarms, node.mode.name)
+        for k in missed:
+            ev.append((t, k, "missed_command"))
 
     # -- the loop ---------------------------------------------------------------------------------------------
 
@@ -191,11 +310,26 @@ class SilRun:
         o, w = self.options, self.world
         t = n * self.config.vehicle.dt
         now_ns = n * self.dt_ns
-        for msg in self.vehicle_frames():
+        send = self.sim_bus.send
+        if self.injector is not None:
+            self.injector.before_step(n, t, self)
+
+        def put(msg: can.Message) -> None:
             for out in (o.frame_filter(t, msg) if o.frame_filter else (msg,)):
-                self.sim_bus.send(out)
+                send(out)
+
+        frames = self.vehicle_frames(t)
+        if self.injector is not None:
+            self.injector.transmit(t, frames, put)
+        else:
+            for msg in frames:
+                put(msg)
         for runner in self.runners:
-            runner.step(now_ns)
+            try:
+                runner.step(now_ns)
+            except Exception as exc:  # noqa: BLE001 - a node bug ends the run cleanly, named and counted
+                self.node_exceptions += 1
+                raise NodeError(runner.node.k, t, exc) from exc
             r = runner.node.last_result
             if r is not None:
                 self.depths.append(r.depth)
@@ -206,8 +340,10 @@ class SilRun:
             if len(got) == w.n_followers or time.monotonic() >= deadline:
                 break
         self.missed_commands += w.n_followers - len(got)
+        self._record_evidence(t, (k for k in self.commands if k not in got))
         w.step(self.commands, self.modes)
         self._log(t)
+        self._write_rows()
         if o.on_step is not None:
             o.on_step(n, self)
 
@@ -219,7 +355,16 @@ class SilRun:
         if o.out is not None:
             o.out.mkdir(parents=True, exist_ok=True)
             log_path = o.out / "can.log"
+            csv_path = o.out / "trajectories.csv"
+            json_path = o.out / "metrics.json"
+            # a run that dies without a word (SIGKILL) still leaves metrics.json saying it is partial
+            _write_json(json_path, {"partial": True, "status": "running", "scenario": o.profile.name,
+                                    "controller": o.controller, "seed": o.seed})
             self._log_writer = can.Logger(str(log_path))
+            self._csv = csv_path.open("w", newline="")
+            self._csv_writer = csv.writer(self._csv)
+            self._csv_writer.writerow(TRAJECTORY_COLUMNS)
+            self._csv.flush()
         else:
             self._log_writer = _NullWriter()
         n_steps = self.world.n_steps
@@ -227,8 +372,11 @@ class SilRun:
         t_start = time.monotonic()
         late = 0
         error: BaseException | None = None
+        restore = self._install_signals() if o.handle_signals else None
         try:
             for n in range(n_steps):
+                if self._stop_signal is not None:
+                    raise KeyboardInterrupt
                 if o.realtime:
                     delay = t_start + n * period - time.monotonic()
                     if delay > 0:
@@ -239,23 +387,57 @@ class SilRun:
                 if progress is not None:
                     progress(n + 1, n_steps)
             partial = False
-        except (KeyboardInterrupt, SdhlError) as exc:
+        except BaseException as exc:  # noqa: BLE001 - the files below are written whatever ended the run
             error = exc
         finally:
+            self._finishing = True  # from here on a signal is noted, never raised: the files must be whole
             wall = time.perf_counter() - wall0
-            metrics = self.metrics(wall, partial, late)
-            if error is not None:
-                metrics["error"] = f"{type(error).__name__}: {error}"
-            if o.out is not None:
-                self._log_writer.stop()
-                csv_path = o.out / "trajectories.csv"
-                write_trajectories(self.world, csv_path)
-                json_path = o.out / "metrics.json"
-                json_path.write_text(json.dumps(_json_safe(metrics), indent=2, allow_nan=False) + "\n")
-            self.close()
+            try:
+                metrics = self.metrics(wall, partial, late)
+                if error is not None:
+                    metrics["error"] = _describe(error, self._stop_signal)
+                if o.out is not None:
+                    self._log_writer.stop()
+                    self._write_rows(final=True)
+                    assert self._csv is not None
+                    self._csv.close()
+                    self._csv = self._csv_writer = None
+                    _write_json(json_path, metrics)  # type: ignore[arg-type]
+                self.result = SilResult(metrics, csv_path, json_path, log_path, partial,
+                                        metrics.get("error"))
+            finally:
+                self.close()
+                if restore is not None:
+                    restore()
         if error is not None and not isinstance(error, KeyboardInterrupt):
             raise error
-        return SilResult(metrics, csv_path, json_path, log_path, partial)
+        return self.result
+
+    def _install_signals(self) -> Callable[[], None] | None:
+        """SIGINT/SIGTERM: stop at the next step boundary; a second one interrupts at once (if not finishing)."""
+        if threading.current_thread() is not threading.main_thread():
+            return None
+
+        def handler(signum: int, frame: Any) -> None:
+            first = self._stop_signal is None
+            if first:
+                self._stop_signal = signum
+            if not first and not self._finishing:
+                raise KeyboardInterrupt
+
+        old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+        for sig in old:
+            signal.signal(sig, handler)
+
+        def restore() -> None:
+            for sig, h in old.items():
+                signal.signal(sig, h)
+            # A process that would have died of SIGTERM (default disposition) still does, now that the files are
+            # whole; a caller with a handler of its own (the CLI) gets the partial result instead.
+            if self._stop_signal == signal.SIGTERM and old[signal.SIGTERM] == signal.SIG_DFL:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+        return restore
 
     def close(self) -> None:
         for bus in self._buses:
@@ -283,6 +465,10 @@ class SilRun:
             for r in self.runners for ch in r.node.mode_changes
         ]
         sim_s = (traj.t.size - 1) * self.config.vehicle.dt
+        dt = self.config.vehicle.dt
+        modes = [m_.name for m_ in Mode]
+        time_in_mode = {name: [float(np.count_nonzero(traj.mode[:-1, traj.follower(k)] == name) * dt)
+                               for k in range(1, self.options.n_followers + 1)] for name in modes}
         m.update({
             "scenario": self.options.profile.name,
             "controller": self.options.controller,
@@ -310,8 +496,38 @@ class SilRun:
             "can_frames_logged": self.log_frames,
             "wall_time_s": wall_s,
             "realtime_factor": sim_s / wall_s if wall_s > 0 else None,
+            "time_in_mode": time_in_mode,
+            "commands_checked": self.commands_checked,
+            "commands_out_of_bounds": len(self.commands_out_of_bounds),
+            "commands_out_of_bounds_detail": self.commands_out_of_bounds[:20],
+            "node_exceptions": self.node_exceptions,
+            "node_stats": [
+                {"follower": n.k, "received": n.stats.received, "accepted": n.stats.accepted,
+                 "ignored": n.stats.ignored, "rejected": sum(n.stats.rejected.values()),
+                 "retracted": n.stats.retracted, "counter_gaps": n.stats.counter_gaps,
+                 "solver_failures": n.stats.solver_failures, "solver_timeouts": n.stats.solver_timeouts,
+                 "deadline_flags": n.stats.deadline_misses, "actuator_alarms": n.stats.actuator_alarms,
+                 "actuator_tau_estimate": n.actuator_monitor.tau_estimate}
+                for n in self.nodes],
+            "error": None,
         })
+        if self.injector is not None:
+            m["fault_schedule"] = self.injector.schedule.name
+            m["faults"] = self.injector.report(self.evidence)
         return m
+
+
+def _describe(error: BaseException, stop_signal: int | None) -> str:
+    if isinstance(error, KeyboardInterrupt):
+        return f"interrupted by {signal.Signals(stop_signal).name}" if stop_signal else "KeyboardInterrupt"
+    return f"{type(error).__name__}: {error}"
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    """Write ``obj`` as JSON atomically (a reader never sees half a file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(_json_safe(obj), indent=2, allow_nan=False) + "\n")
+    os.replace(tmp, path)
 
 
 def _json_safe(obj: Any) -> Any:
@@ -335,12 +551,17 @@ class _NullWriter:
         pass
 
 
+def _format_row(row: tuple[Any, ...]) -> list[Any]:
+    t, vehicle, role, x, v, a, gap, u, mode = row
+    return [f"{t:.3f}", vehicle, role, f"{x:.4f}", f"{v:.4f}", f"{a:.4f}",
+            "" if gap is None else f"{gap:.4f}", "" if u is None else f"{u:.4f}", mode or ""]
+
+
 def write_trajectories(world: World, path: Path) -> None:
     """``t, vehicle, role, x, v, a, gap, u, mode``: one row per vehicle and step (DESIGN.md)."""
     traj = world.trajectories()
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(TRAJECTORY_COLUMNS)
-        for t, vehicle, role, x, v, a, gap, u, mode in traj.rows():
-            w.writerow([f"{t:.3f}", vehicle, role, f"{x:.4f}", f"{v:.4f}", f"{a:.4f}",
-                        "" if gap is None else f"{gap:.4f}", "" if u is None else f"{u:.4f}", mode or ""])
+        for row in traj.rows():
+            w.writerow(_format_row(row))

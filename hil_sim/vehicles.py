@@ -184,6 +184,8 @@ class Follower:
 
     ``accel`` is the measured acceleration; ``actuator_accel`` the lag's state (equal unless at rest). The
     command is clipped to ``[a_min, a_max]`` of the vehicle configuration; ``clipped_commands`` counts how often.
+    ``tau_a`` is the configuration's lag (the controller's model) unless given: a plant that lags differently from
+    the model is a fault class of ``hil_sim.faults``; the attribute may also be changed between steps.
     """
 
     __slots__ = (
@@ -198,11 +200,14 @@ class Follower:
         "tau_a",
     )
 
-    def __init__(self, vehicle: Vehicle, position: float, speed: float, accel: float = 0.0) -> None:
+    def __init__(self, vehicle: Vehicle, position: float, speed: float, accel: float = 0.0,
+                 tau_a: float | None = None) -> None:
         if speed < 0.0:
             raise ConfigError("initial_speed", f"must be >= 0, got {speed}")
+        if tau_a is not None and not (math.isfinite(tau_a) and tau_a > 0.0):
+            raise ConfigError("tau_a", f"must be a finite lag > 0 s, got {tau_a!r}")
         self.dt = vehicle.dt
-        self.tau_a = vehicle.tau_a
+        self.tau_a = vehicle.tau_a if tau_a is None else float(tau_a)
         self.a_min = vehicle.a_min
         self.a_max = vehicle.a_max
         self.position = float(position)

@@ -25,7 +25,7 @@ command (and controller mode) applied from ``t_n``; the last row has no command.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -155,6 +155,7 @@ class World:
         duration: float | None = None,
         leader_gap: float | None = None,
         leader_accel_limits: tuple[float, float] = LEADER_ACCEL_LIMITS,
+        plant_tau_a: float | Sequence[float] | None = None,
     ) -> None:
         if (
             isinstance(n_followers, bool)
@@ -209,8 +210,16 @@ class World:
             0.0,
             accel_limits=leader_accel_limits,
         )
+        # The followers' true actuator lag: the model's (config) unless ``plant_tau_a`` says otherwise (one value
+        # for all, or one per follower).
+        if plant_tau_a is None or isinstance(plant_tau_a, (int, float)):
+            taus: list[float | None] = [plant_tau_a] * self.n_followers  # type: ignore[list-item]
+        else:
+            taus = [float(x) for x in plant_tau_a]
+            if len(taus) != self.n_followers:
+                raise ConfigError("plant_tau_a", f"needs one lag per follower ({self.n_followers}), got {len(taus)}")
         self.followers: tuple[Follower, ...] = tuple(
-            Follower(veh, -k * (veh.desired_gap + L), v0) for k in range(1, self.n_followers + 1)
+            Follower(veh, -k * (veh.desired_gap + L), v0, tau_a=taus[k - 1]) for k in range(1, self.n_followers + 1)
         )
         self._n = 0
         self.collisions: list[Collision] = []
@@ -380,6 +389,20 @@ class World:
         self._hgap[n] = self._gap
 
     # -- output ----------------------------------------------------------------------------------------------
+
+    def rows(
+        self, start: int = 0, stop: int | None = None
+    ) -> Iterator[tuple[float, int, str, float, float, float, float | None, float | None, str | None]]:
+        """Rows ``start .. stop - 1`` of the trajectory table (default: to the current step), without copying the
+        history; the same tuples as :meth:`Trajectories.rows` (for writing the table as the run goes)."""
+        stop = self._n + 1 if stop is None else min(stop, self._n + 1)
+        for n in range(max(start, 0), stop):
+            t = float(self._t[n])
+            for i, role in enumerate(self._roles):
+                gap = float(self._hgap[n, i])
+                u = float(self._hu[n, i])
+                yield (t, i, role, float(self._hx[n, i]), float(self._hv[n, i]), float(self._ha[n, i]),
+                       None if math.isnan(gap) else gap, None if math.isnan(u) else u, self._hmode[n, i])
 
     def trajectories(self) -> Trajectories:
         """The history up to now (copies), rows 0 .. step_index."""

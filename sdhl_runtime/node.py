@@ -12,15 +12,27 @@ group is *stale* after ``stale_periods`` control periods and *lost* after ``lost
 Modes (DESIGN.md, "CAN"):
 
 * ``SDHL`` -- leader, predecessor and ego data fresh: the compiled SMPC step.
-* ``ACC`` -- leader or predecessor data stale: own-radar constant-time-gap ACC with a larger gap.
+* ``ACC`` -- leader or predecessor data stale, or the predecessor's own status (``ControllerStatus_{k-1}``, when
+  fresh) says it is not in SDHL: own-radar constant-time-gap ACC with a larger gap. A follower whose predecessor
+  no longer follows the leader must not keep closing on the leader through it.
 * ``STOP`` -- ego sensors stale, or the solver failed ``stop_after_failures`` steps in a row: controlled stop.
   A stop caused by the solver is held until it has solved ``recover_after_successes`` steps in a row.
 
 The status frame carries the mode and the reason as fault flags; every mode change is recorded.
+
+Beyond E2E, every frame the node uses passes the physical plausibility checks of
+:mod:`sdhl_runtime.plausibility` (per frame on arrival, before the counter check; across messages once per step,
+before the state is built). A frame that fails one is rejected and counted under a named reason
+(``implausible_*``), like a frame that fails its CRC: ``received == accepted + ignored + sum(rejected)`` always.
+The node also counts frames lost according to the counters (``stats.counter_gaps``, AUTOSAR's "OK, some lost"),
+flags a step slower than ``timing.budget_ns`` (``DEADLINE_MISS``), discards a solve slower than
+``timing.solve_timeout_ns`` or with a non-finite or out-of-bounds plan (a solver failure), and watches the
+actuator lag with an :class:`~sdhl_runtime.plausibility.ActuatorMonitor` (``stats.actuator_alarms``).
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -48,6 +60,7 @@ from can_dbc import (
 from .config import SdhlConfig
 from .errors import FrameError
 from .fallback import AccLaw, ControlledStop
+from .plausibility import ActuatorMonitor, PlausibilityLimits, PlausibilityMonitor, Sample, Track
 from .solver import DEFAULT_BUILD_DIR, Controller, StepResult
 from .state import ControllerInput
 
@@ -59,14 +72,8 @@ class NodeTiming:
     period_ns: int = 100_000_000  # the control step, dt
     stale_periods: int = 3
     lost_periods: int = 10
-
-
-@dataclass
-class _Latest:
-    """The last accepted value of one message and when it arrived (injected clock)."""
-
-    message: object = None
-    at_ns: int | None = None
+    budget_ns: int | None = None  # a step computing longer is flagged DEADLINE_MISS (None: not checked)
+    solve_timeout_ns: int | None = None  # a solve taking longer is discarded as a solver failure (None: never)
 
 
 @dataclass
@@ -86,6 +93,11 @@ class NodeStats:
     steps: int = 0
     solver_failures: int = 0
     compute_ns: list[int] = field(default_factory=list)
+    counter_gaps: int = 0  # frames missing between accepted counters (tolerated up to counter_max_delta - 1)
+    retracted: int = 0  # frames accepted on arrival, then rejected by a cross-check (included in rejected)
+    deadline_misses: int = 0
+    solver_timeouts: int = 0
+    actuator_alarms: int = 0  # steps in which the actuator monitor saw a lag unlike the model's
 
 
 class ControllerNode:
@@ -104,6 +116,7 @@ class ControllerNode:
         recover_after_successes: int = 10,
         counter_max_delta: int = 3,
         cpu_clock: Callable[[], int] = time.perf_counter_ns,
+        plausibility: PlausibilityLimits | None = None,
     ) -> None:
         if not 1 <= follower_index <= can_dbc.MAX_FOLLOWERS:
             raise FrameError("out_of_range", f"follower_index {follower_index} not in 1..{can_dbc.MAX_FOLLOWERS}")
@@ -123,6 +136,7 @@ class ControllerNode:
         self.faults = Fault.NONE
         self.mode_changes: list[ModeChange] = []
         self.last_result: StepResult | None = None
+        self.last_input: ControllerInput | None = None  # the state of the last SMPC step (after all checks)
         self.last_command: float = 0.0
         self._consecutive_failures = 0
         self._consecutive_successes = 0
@@ -130,15 +144,15 @@ class ControllerNode:
         self._rejected_since_status = False
         # which (type, index) this node listens to, and where each is kept
         pred = self.k - 1
-        self._latest: dict[tuple[type, int | None], _Latest] = {}
+        self._latest: dict[tuple[type, int | None], Track] = {}
         wanted: list[tuple[type, int | None]] = [
             (LeaderState, None), (LeaderRadar, None), (LeaderPosition, None),
             (EgoSensors, self.k), (EgoRangeRate, self.k), (VehiclePosition, self.k),
         ]
         if pred >= 1:
-            wanted += [(VehicleState, pred), (VehiclePosition, pred), (VehiclePlan, pred)]
+            wanted += [(VehicleState, pred), (VehiclePosition, pred), (VehiclePlan, pred), (ControllerStatus, pred)]
         for key in wanted:
-            self._latest[key] = _Latest()
+            self._latest[key] = Track()
         self._groups: dict[str, tuple[tuple[type, int | None], ...]] = {
             "leader": ((LeaderState, None), (LeaderRadar, None), (LeaderPosition, None)),
             "predecessor": ((VehicleState, pred), (VehiclePosition, pred)) if pred >= 1 else (),
@@ -148,6 +162,13 @@ class ControllerNode:
             g: tuple(can_dbc.frame_id(t, i) for t, i in keys) for g, keys in self._groups.items()
         }
         self._lost_groups: set[str] = set()
+        vehicle = self.config.vehicle
+        self.plausibility = PlausibilityMonitor(self.k, plausibility or PlausibilityLimits(), self.timing.period_ns,
+                                                vehicle.vehicle_length, vehicle.a_min, vehicle.a_max)
+        self.actuator_monitor = ActuatorMonitor(vehicle.tau_a, vehicle.dt)
+        self._last_counter: dict[int, int] = {}
+        self._last_tick_ns: int | None = None
+        self._monitored: Sample | None = None
 
     # -- receive ----------------------------------------------------------------------------------------------
 
@@ -168,23 +189,51 @@ class ControllerNode:
             return
         message = decoded.message
         key = (type(message), getattr(message, "index", None))
-        slot = self._latest.get(key)
-        if slot is None:
+        track = self._latest.get(key)
+        if track is None:
             self.stats.ignored += 1
             return
-        problem = self.monitor.check(decoded.frame_id, decoded.counter)
+        # Plausibility first: a rejected frame must not consume its counter value, or an attacker's frame would
+        # make the genuine one that follows it with the same counter look like a repetition.
+        problem = self.plausibility.check_frame(message, now_ns, track.cur)
+        if problem is None:
+            problem = self.monitor.check(decoded.frame_id, decoded.counter)
         if problem is not None:
             self._reject(problem)
             return
-        slot.message = message
-        slot.at_ns = now_ns
+        last = self._last_counter.get(decoded.frame_id)
+        if last is not None:
+            self.stats.counter_gaps += max((decoded.counter - last) % can_dbc.COUNTER_MODULO - 1, 0)
+        self._last_counter[decoded.frame_id] = decoded.counter
+        position = getattr(message, "position", None)
+        fresh_fix = position is None or track.cur is None or position != track.cur.message.position  # type: ignore
+        track.push(Sample(message, now_ns, decoded.counter, fresh_fix))
         self.stats.accepted += 1
+
+    def _retract(self, key: tuple[type, int | None], reason: str) -> None:
+        """A frame accepted on arrival failed a cross-check: fall back to the previous sample, count it rejected,
+        and hold the message non-fresh for ``stale_periods``."""
+        self._latest[key].retract(self._now_ns + self.timing.stale_periods * self.timing.period_ns)
+        self.stats.accepted -= 1
+        self.stats.retracted += 1
+        self._reject(reason)
 
     # -- freshness --------------------------------------------------------------------------------------------
 
     def _age_periods(self, key: tuple[type, int | None], now_ns: int) -> float:
-        at = self._latest[key].at_ns
-        return float("inf") if at is None else (now_ns - at) / self.timing.period_ns
+        track = self._latest[key]
+        at = track.at_ns
+        age = float("inf") if at is None else (now_ns - at) / self.timing.period_ns
+        return max(age, self.timing.stale_periods) if track.held(now_ns) else age
+
+    def _predecessor_degraded(self, now_ns: int) -> bool:
+        """The predecessor's fresh status says it is not in SDHL (no status, or a stale one, says nothing)."""
+        if self.k == 1:
+            return False
+        key = (ControllerStatus, self.k - 1)
+        status = self._latest[key].message
+        return (status is not None and self._age_periods(key, now_ns) < self.timing.stale_periods
+                and status.mode != Mode.SDHL)  # type: ignore[attr-defined]
 
     def _group_state(self, group: str, now_ns: int) -> str:
         """'fresh', 'stale' or 'lost' for a signal group (the worst of its messages)."""
@@ -202,6 +251,7 @@ class ControllerNode:
             # a 4-bit counter cannot span an outage: the first frame after it starts a fresh count
             for fid in self._ids_by_group[group]:
                 self.monitor.reset(fid)
+                self._last_counter.pop(fid, None)
             self._lost_groups.add(group)
         elif state != "lost":
             self._lost_groups.discard(group)
@@ -232,11 +282,17 @@ class ControllerNode:
     def tick(self, now_ns: int) -> list[can.Message]:
         """One control step at ``now_ns``: returns the command, status and plan frames to send."""
         t0 = self.cpu_clock()
+        self._now_ns = now_ns
+        self.plausibility.cross_check(self._latest, self._retract)
+        self._watch_actuator()
+        self._last_tick_ns = now_ns
         leader = self._group_state("leader", now_ns)
         pred = self._group_state("predecessor", now_ns)
         ego = self._group_state("ego", now_ns)
         self._plan_fresh = (self.k > 1 and self._age_periods((VehiclePlan, self.k - 1), now_ns)
                             < self.timing.stale_periods)
+        if pred == "fresh" and self._predecessor_degraded(now_ns):
+            pred = "degraded"
         faults = Fault.NONE
         if leader != "fresh":
             faults |= Fault.LEADER_LOST
@@ -263,8 +319,17 @@ class ControllerNode:
                 result = None
                 ok = False
             else:
+                s0 = self.cpu_clock()
                 result = self.controller.step(state)
-                ok = result.ok
+                solve_ns = self.cpu_clock() - s0
+                ok = self._usable(result, vmin, vmax)
+                timeout = self.timing.solve_timeout_ns
+                if ok and timeout is not None and solve_ns > timeout:
+                    # a plan that comes too late is not applied: the step counts as a solver failure
+                    self.stats.solver_timeouts += 1
+                    ok = False
+                if ok:
+                    self.last_input = state
             if ok:
                 self._consecutive_failures = 0
                 self._consecutive_successes += 1
@@ -288,8 +353,13 @@ class ControllerNode:
             else:
                 # one failed step: the solver's own fallback (own-radar ACC), said in the status
                 mode = Mode.ACC
-                command = result.u0 if result is not None else self.acc.command(
-                    ego_msg.speed, ego_msg.radar_gap, rr_msg.radar_range_rate, vmin, vmax)
+                if result is not None and not result.ok and math.isfinite(result.u0):
+                    command = result.u0
+                else:  # no result, or one that looked fine but is unusable: the node's own ACC law
+                    command = self.acc.command(ego_msg.speed, ego_msg.radar_gap, rr_msg.radar_range_rate, vmin, vmax)
+        if not math.isfinite(command):  # never reached by the laws above; a last guard, said in the status
+            faults |= Fault.SOLVER_FAULT
+            command = self.stop.command(float("nan"), vmin, vmax)
         command = min(max(command, vmin), vmax)  # a controller never emits a command outside its bounds
         self.last_result = result
         self.last_command = command
@@ -299,8 +369,11 @@ class ControllerNode:
         if mode != self.mode:
             self.mode_changes.append(ModeChange(now_ns, self.mode, mode, faults))
             self.mode = mode
-        self.faults = faults
         compute_ns = self.cpu_clock() - t0
+        if self.timing.budget_ns is not None and compute_ns > self.timing.budget_ns:
+            faults |= Fault.DEADLINE_MISS
+            self.stats.deadline_misses += 1
+        self.faults = faults
         self.stats.steps += 1
         self.stats.compute_ns.append(compute_ns)
         solve_us = min(int(compute_ns // 1000), _SOLVE_TIME_MAX_US)
@@ -312,6 +385,33 @@ class ControllerNode:
         ]
 
     _plan_fresh = False
+    _now_ns = 0
+
+    @staticmethod
+    def _usable(result: StepResult, vmin: float, vmax: float) -> bool:
+        """An ``ok`` result whose whole input sequence is finite and inside the bounds (what is broadcast)."""
+        if not result.ok:
+            return False
+        eps = 1e-6
+        return all(math.isfinite(u) and vmin - eps <= u <= vmax + eps for u in result.U[:can_dbc.PLAN_LENGTH]) \
+            and math.isfinite(result.u0) and vmin - eps <= result.u0 <= vmax + eps
+
+    def _watch_actuator(self) -> None:
+        """Feed the actuator monitor once per new ego sample: measured acceleration one period after a command."""
+        track = self._latest[(EgoSensors, self.k)]
+        cur, prev = track.cur, track.prev
+        if cur is None or prev is None or cur is self._monitored or self._last_tick_ns is None:
+            return
+        self._monitored = cur
+        one_period = abs((cur.at_ns - prev.at_ns) - self.timing.period_ns) <= self.timing.period_ns // 4
+        if not (one_period and (cur.counter - prev.counter) % can_dbc.COUNTER_MODULO == 1
+                and prev.at_ns <= self._last_tick_ns < cur.at_ns):
+            self.actuator_monitor.reset()
+            return
+        old: EgoSensors = prev.message  # type: ignore[assignment]
+        new: EgoSensors = cur.message  # type: ignore[assignment]
+        if self.actuator_monitor.update(old.accel, new.accel, self.last_command, min(old.speed, new.speed)):
+            self.stats.actuator_alarms += 1
 
     @property
     def rejected(self) -> dict[str, int]:

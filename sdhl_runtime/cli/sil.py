@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError
+from ..errors import ConfigError, SdhlError
 from .common import add_build_dir, add_bus, add_driver_params, add_json, config_from_args, print_json, writable_dir
 
 DEFAULTS = {1: (2.0, 2.0), 2: (-6.0, 5.0)}  # case -> (accel, range)
@@ -34,6 +34,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--replay", type=int, default=None, metavar="PAIR_ID",
                    help="drive the background HV with a real leader's speed from --data")
     p.add_argument("--data", type=Path, nargs="+", default=None, help="CSV files for --replay")
+    p.add_argument("--faults", type=Path, default=None, metavar="FILE",
+                   help="fault schedule (.toml or .json, see docs/faults.md) injected into the run")
+    p.add_argument("--solve-timeout-ms", type=float, default=None,
+                   help="the nodes discard a solve slower than this (default: no timeout, reproducible lock-step)")
     add_bus(p)
     add_build_dir(p)
     add_driver_params(p)
@@ -89,6 +93,11 @@ def _progress(enabled: bool, label: str):  # type: ignore[no-untyped-def]
 def run_one(args: argparse.Namespace, controller: str, out: Path) -> dict[str, Any]:
     from hil_sim.sil import SilOptions, SilRun
 
+    faults = None
+    if getattr(args, "faults", None) is not None:
+        from hil_sim.faults import load_schedule
+
+        faults = load_schedule(args.faults)
     config = config_from_args(args, controller=controller)
     _ensure_solver(config, args.build_dir, not args.no_generate)
     profile, scenario = _profile(args)
@@ -96,12 +105,16 @@ def run_one(args: argparse.Namespace, controller: str, out: Path) -> dict[str, A
         profile=profile, n_followers=args.followers, controller=controller, seed=args.seed,
         duration=args.duration, bus=args.bus, channel=args.channel, realtime=args.realtime,
         budget_ms=args.budget_ms, config=config, build_dir=args.build_dir, out=out,
-        leader_gap=getattr(profile, "leader_gap", None),
+        leader_gap=getattr(profile, "leader_gap", None), faults=faults, solve_timeout_ms=args.solve_timeout_ms,
     )
     sil = SilRun(options)
     update, close = _progress(sys.stderr.isatty() and args.duration >= 5, f"sil {controller}")
     try:
         result = sil.run(progress=update)
+    except SdhlError:
+        if sil.result is not None and sil.result.metrics_json is not None:
+            print(f"sdhl sil: the run ended early; partial results written to {out}", file=sys.stderr)
+        raise
     finally:
         close()
     metrics = result.metrics
@@ -143,6 +156,12 @@ def run(args: argparse.Namespace) -> int:
         ct = [results[n]["compute_time_us"] for n in names]
         print(f"{'compute_time_us p50/p99':<24}" + "".join(
             f"{_fmt(c['median']) + ' / ' + _fmt(c['p99']):>26}" for c in ct))
+        for n in names:
+            for f in results[n].get("faults", []):
+                seen = (f"detected after {f['latency_s']:.1f} s by follower {f['detected_by_follower']} "
+                        f"({f['detected_by']})" if f["detected"] else "not detected")
+                print(f"{n}: fault {f['label']} ({f['kind']}, expect {f['expect']}): onset "
+                      f"{'-' if f['onset'] is None else format(f['onset'], '.1f')} s, {seen}")
         for n in names:
             print(f"{n}: {results[n]['files']['trajectories']}, {results[n]['files']['can_log']}")
     partial = any(r["partial"] for r in results.values())
