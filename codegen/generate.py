@@ -23,10 +23,10 @@ from sdhl_runtime.errors import InternalError
 from .model import GAP_ERR_PRED, LinearModel
 
 TEMPLATE = Path(__file__).with_name("step_template.c")
-# -O2: the step is small dense loops, -O3 measured no better. -ffp-contract=off: no FMA contraction, so the
+# -O3: 5-8 % faster than -O2 on the replayed stream (docs/performance.md). -ffp-contract=off: no FMA contraction, so the
 # tree's probabilities are bit-identical to the numpy reference (ties in the best-first order stay ties).
 # -fno-math-errno lets gcc inline sqrt. No -march=native: the library must run on any x86-64 of the fleet.
-CFLAGS = ("-O2", "-std=gnu99", "-fPIC", "-shared", "-Wall", "-Werror", "-ffp-contract=off", "-fno-math-errno")
+CFLAGS = ("-O3", "-std=gnu99", "-fPIC", "-shared", "-Wall", "-Werror", "-ffp-contract=off", "-fno-math-errno")
 
 
 def _c_list(values) -> str:

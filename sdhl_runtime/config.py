@@ -34,7 +34,7 @@ from typing import Any, Mapping
 
 from .errors import ConfigError
 
-GENERATOR_VERSION = "1.0.0"
+GENERATOR_VERSION = "1.1.0"
 
 
 def _check_finite(name: str, value: Any) -> float:
