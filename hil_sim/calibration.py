@@ -98,8 +98,10 @@ class CalibrationSettings:
         if self.sigma0_estimator not in SIGMA0_ESTIMATORS:
             raise ConfigError("--sigma0", f"must be one of {', '.join(SIGMA0_ESTIMATORS)}, "
                               f"got {self.sigma0_estimator!r}")
-        if self.popsize < 2 or self.maxiter < 1:
-            raise ConfigError("--maxiter", "need popsize >= 2 and maxiter >= 1")
+        if self.popsize < 2:
+            raise ConfigError("--popsize", f"must be >= 2, got {self.popsize}")
+        if self.maxiter < 1:
+            raise ConfigError("--maxiter", f"must be >= 1, got {self.maxiter}")
         for name in PARAM_NAMES:
             lo, hi = self.bounds[name]
             if not lo < hi:
