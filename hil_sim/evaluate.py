@@ -143,6 +143,12 @@ class Settings:
     n_followers: int = 2
     tree_cell: str | None = None
     tree_time: float = DEFAULT_SETTLE + TREE_TIME_AFTER_SETTLE
+    # controller -> SHA-256 of its compiled library. The spec hash does not change when the generator's C changes
+    # and a solver is rebuilt in place; the digest does, so such runs are neither mixed nor reused.
+    solver_digests: tuple[tuple[str, str], ...] = ()
+
+    def solver_digest(self, controller: str) -> str | None:
+        return dict(self.solver_digests).get(controller)
 
     def run_duration(self, cell: Cell) -> float:
         natural = cell.natural_duration(self.settle)
@@ -161,6 +167,7 @@ class Settings:
             "settle": self.settle,
             "n_followers": self.n_followers,
             "spec_hash": spec_hash(config),
+            "solver_sha256": self.solver_digest(spec.controller),
             "detail": spec.detail,
             "tree_time": self.tree_time if self._records_tree(spec) else None,
         }
@@ -168,6 +175,66 @@ class Settings:
 
     def _records_tree(self, spec: RunSpec) -> bool:
         return spec.detail and spec.controller == "sdhl" and spec.cell.id == self.tree_cell
+
+
+def ensure_solver(config: SdhlConfig, build_dir: Path, allow_generate: bool = True) -> Path:
+    """The library of ``config`` in ``build_dir``, (re)built when it is missing or its manifest's spec hash is not
+    the configuration's (codegen is imported only then); SolverError when that is needed but not allowed."""
+    from sdhl_runtime.errors import SolverError
+    from sdhl_runtime.solver import library_path
+
+    lib = library_path(config, build_dir)
+    try:
+        current = json.loads(lib.with_name("manifest.json").read_text()).get("spec_hash") if lib.exists() else None
+    except (OSError, ValueError):
+        current = None
+    if current == spec_hash(config):
+        return lib
+    if not allow_generate:
+        state = "missing" if current is None else f"built for spec {current}, not {spec_hash(config)}"
+        raise SolverError(f"solver {lib.parent} is {state}; run `sdhl generate --controller {config.controller} "
+                          f"--nodes {config.tree.n_max} --build-dir {build_dir}` or drop --no-generate")
+    from codegen.generate import build
+
+    print(f"sdhl evaluate: building solver {config.solver_name} in {build_dir}", file=sys.stderr)
+    build(config, build_dir)
+    return lib
+
+
+def file_digest(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def solver_digests(config: SdhlConfig, build_dir: Path) -> tuple[tuple[str, str], ...]:
+    """SHA-256 of each controller's compiled library (for :attr:`Settings.solver_digests`)."""
+    from sdhl_runtime.solver import library_path
+
+    return tuple((c, file_digest(library_path(config.with_controller(c), build_dir))) for c in CONTROLLERS)
+
+
+# library path -> digest of the file when this process first used it: dlopen keeps the first library loaded from a
+# path for the life of the process, so a rebuild on disk after that is not what this process runs
+_FIRST_SEEN: dict[str, str] = {}
+
+
+def check_solver(config: SdhlConfig, build_dir: Path, expected: str | None) -> str:
+    """The library's digest; SolverError if it is not the campaign's or not what this process loaded first."""
+    from sdhl_runtime.errors import SolverError
+    from sdhl_runtime.solver import library_path
+
+    path = library_path(config, build_dir)
+    try:
+        now = file_digest(path)
+    except OSError as exc:
+        raise SolverError(f"cannot read {path}: {exc.strerror or exc}") from None
+    first = _FIRST_SEEN.setdefault(str(path.resolve()), now)
+    if expected is not None and now != expected:
+        raise SolverError(f"{path} was rebuilt after the campaign started (digest {now[:12]}, campaign "
+                          f"{expected[:12]}); rerun the command to redo the runs with the new solver")
+    if first != now:
+        raise SolverError(f"{path} changed on disk while this worker ({os.uname().nodename}, pid {os.getpid()}) "
+                          "had the old one loaded; restart the workers")
+    return now
 
 
 def paper_cells() -> list[Cell]:
@@ -323,6 +390,8 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
     duration = settings.run_duration(cell)
     profile = cell.profile(duration, settings.settle)
     build_dir = Path(settings.build_dir)
+    digest = check_solver(settings.config.with_controller(spec.controller), build_dir,
+                          settings.solver_digest(spec.controller))
     captured: dict[str, Any] = {}
     on_step: Callable[[int, Any], None] | None = None
     if settings._records_tree(spec):
@@ -353,6 +422,7 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
         "controller": spec.controller,
         "seed": spec.seed,
         "duration": duration,
+        "solver_sha256": digest,
         "metrics": metrics,
         "host": os.uname().nodename,
     }
@@ -877,21 +947,16 @@ def measure_compute_time(
     """Per-step latency of the compiled SDHL step for each tree size, over recorded closed-loop states.
 
     Latencies are the solver's own (measured inside C) and the Python call around it; ``breakdown_us`` splits the
-    median into tree, condensing and QP. Missing solvers are generated (codegen, imported only then).
+    median into tree, condensing and QP. Missing or stale solvers are generated (:func:`ensure_solver`).
     """
-    from sdhl_runtime.solver import Controller, library_path
+    from sdhl_runtime.solver import Controller
 
     if not states:
         raise ConfigError("states", "no recorded states to time the step on")
     results = []
     for n in sizes:
         cfg = config.with_controller("sdhl").with_nodes(int(n))
-        if not library_path(cfg, build_dir).exists():
-            if not allow_generate:
-                continue
-            from codegen.generate import build
-
-            build(cfg, build_dir)
+        ensure_solver(cfg, build_dir, allow_generate)
         ctrl = Controller(cfg, build_dir=build_dir)
         for s in states[:20]:
             ctrl.step(s)  # warm the caches

@@ -230,7 +230,7 @@ def test_dask_local_cluster_gives_the_local_pool_results(campaign: Path, build_d
     distributed = pytest.importorskip("distributed")
     cells = ev.select_cells(ev.paper_cells(), CELLS.split(","), "paper")
     settings = ev.Settings(config=SdhlConfig(), build_dir=str(build_dir.resolve()), duration=DURATION,
-                           tree_cell=ev.tree_cell_id(cells))
+                           tree_cell=ev.tree_cell_id(cells), solver_digests=ev.solver_digests(SdhlConfig(), build_dir))
     specs = ev.plan(cells, [0, 1])
     # threads in this process (so two runs share one process: their virtual CAN channels must not cross-talk),
     # but a real TCP scheduler on loopback, reached by address as an external cluster would be
@@ -308,3 +308,21 @@ def test_bad_grid_unreachable_scheduler_and_unwritable_out_exit_2(tmp_path: Path
                  "--seeds", "1", "--duration", "11.5", "--build-dir", str(build_dir), "--workers", "1",
                  "--no-progress"]) == 2
     assert not (tmp_path / "f" / "runs").exists()  # refused before any run
+
+
+def test_scheduler_without_distributed_installed_is_one_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
+    with pytest.raises(ev.ConfigError, match=r"--scheduler: needs the 'distributed' package"):
+        ev.DaskPool("tcp://127.0.0.1:8786", connect_timeout=1)
+
+
+def test_a_solver_rebuilt_during_the_campaign_fails_the_run_instead_of_mixing(build_dir: Path) -> None:
+    digests = dict(ev.solver_digests(SdhlConfig(), build_dir))
+    assert ev.check_solver(SdhlConfig(), build_dir, digests["sdhl"]) == digests["sdhl"]
+    settings = ev.Settings(config=SdhlConfig(), build_dir=str(build_dir), duration=11.5,
+                           solver_digests=(("sdhl", "0" * 64), ("baseline", digests["baseline"])))
+    with pytest.raises(ev.SdhlError, match="rebuilt after the campaign started"):
+        ev.execute_run(ev.RunSpec(ev.Cell(1, 1.0, 1.0), "sdhl", 0), settings)
+    spec = ev.RunSpec(ev.Cell(1, 1.0, 1.0), "baseline", 0)
+    assert settings.fingerprint(spec) != ev.Settings(config=SdhlConfig(), build_dir=str(build_dir),
+                                                     duration=11.5).fingerprint(spec)

@@ -92,18 +92,16 @@ def _solver_dir(config: Any, build_dir: Path) -> Path:
 
 
 def _ensure_solvers(config: Any, build_dir: Path, allow_generate: bool) -> list[dict[str, str]]:
+    """Both solvers, rebuilt when missing or stale. (``sil._ensure_solver`` checks only that the library exists,
+    which lets a library of another spec through to the workers, where every run would fail.)"""
+    from hil_sim.evaluate import ensure_solver
+
     from ..config import spec_hash
-    from ..errors import SolverError
-    from ..solver import library_path
-    from .sil import _ensure_solver
 
     out = []
     for ctrl in ("sdhl", "baseline"):
         cfg = config.with_controller(ctrl)
-        _ensure_solver(cfg, build_dir, allow_generate)
-        if not library_path(cfg, build_dir).exists():
-            raise SolverError(f"solver {cfg.solver_name} not found in {build_dir}; run `sdhl generate` "
-                              "or drop --no-generate")
+        ensure_solver(cfg, build_dir, allow_generate)
         out.append({"controller": ctrl, "name": cfg.solver_name, "spec_hash": spec_hash(cfg)})
     return out
 
@@ -142,6 +140,21 @@ def _compute_time(args: argparse.Namespace, config: Any, build_dir: Path, record
     return result
 
 
+def _code_version() -> dict[str, Any]:
+    """The checkout's commit and how many tracked files differ from it (the runs used the working tree)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=10).stdout.splitlines()
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "modified_files": None}
+    return {"commit": commit or None, "modified_files": len(dirty)}
+
+
 def run(args: argparse.Namespace) -> int:
     from hil_sim import evaluate as ev
     from hil_sim.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
@@ -161,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
                             [c.strip() for c in args.cells.split(",") if c.strip()], args.grid)
     solvers = _ensure_solvers(config, build_dir, not args.no_generate)
     settings = ev.Settings(config=config, build_dir=str(build_dir.resolve()), duration=args.duration,
-                           tree_cell=ev.tree_cell_id(cells))
+                           tree_cell=ev.tree_cell_id(cells), solver_digests=ev.solver_digests(config, build_dir))
     specs = ev.plan(cells, list(range(args.seeds)))
     store = ev.RunStore(args.out)
     pool = ev.DaskPool(args.scheduler, args.connect_timeout) if args.scheduler else ev.LocalPool(args.workers)
@@ -181,12 +194,13 @@ def run(args: argparse.Namespace) -> int:
         "grid": args.grid, "seeds": args.seeds, "settle": settings.settle, "n_followers": settings.n_followers,
         "durations_s": durations,
         "duration_desc": f"{durations[0]:g} s" if len(durations) == 1 else f"{durations[0]:g}-{durations[-1]:g} s",
-        "solvers": ", ".join(f"{s['name']} (spec {s['spec_hash']})" for s in solvers),
+        "solvers": ", ".join(f"{s['name']} (spec {s['spec_hash']}, library sha256 "
+                             f"{(settings.solver_digest(s['controller']) or '')[:12]})" for s in solvers),
         "driver": (f"{args.driver_params}" if args.driver_params else "paper Table 2")
         + f" (v0 {config.driver.v0:g}, beta {config.driver.beta:g}, s_c {config.driver.s_c:g}, "
           f"alpha {config.driver.alpha:g}, sigma0 {config.driver.sigma0:g}, {config.driver.intervals} intervals)",
         "cells": [{"cell": c.id, **c.describe(), "note": c.note} for c in cells],
-        "tree_cell": settings.tree_cell, "tree_time": settings.tree_time,
+        "tree_cell": settings.tree_cell, "tree_time": settings.tree_time, "code": _code_version(),
     }
     compute = profile
     if compute is None and outcome.records and not outcome.interrupted:
