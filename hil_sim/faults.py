@@ -520,7 +520,7 @@ class FaultInjector:
         if n <= 0:
             return
         if self.onset[i] is None:
-            self.onset[i] = t
+            self.onset[i] = round(t, 6)
         self.counts[i][what] += n
 
     # -- per step ---------------------------------------------------------------------------------------------
@@ -766,7 +766,7 @@ class FaultInjector:
                         and e[2].startswith(relevant)]
                 if hits:
                     first = min(hits, key=lambda e: (e[0], e[1]))
-                    entry.update(detected=True, detected_at=first[0], latency_s=round(first[0] - onset, 6),
+                    entry.update(detected=True, detected_at=round(first[0], 6), latency_s=round(first[0] - onset, 6),
                                  detected_by=first[2], detected_by_follower=first[1])
                     entry["evidence"] = dict(Counter(e[2] for e in hits))
             out.append(entry)

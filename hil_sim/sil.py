@@ -505,8 +505,10 @@ class SilRun:
                 {"follower": n.k, "received": n.stats.received, "accepted": n.stats.accepted,
                  "ignored": n.stats.ignored, "rejected": sum(n.stats.rejected.values()),
                  "retracted": n.stats.retracted, "counter_gaps": n.stats.counter_gaps,
+                 # wall-clock counts (deadline flags) stay out: apart from the timing fields, metrics.json is
+                 # reproducible run to run
                  "solver_failures": n.stats.solver_failures, "solver_timeouts": n.stats.solver_timeouts,
-                 "deadline_flags": n.stats.deadline_misses, "actuator_alarms": n.stats.actuator_alarms,
+                 "actuator_alarms": n.stats.actuator_alarms,
                  "actuator_tau_estimate": n.actuator_monitor.tau_estimate}
                 for n in self.nodes],
             "error": None,

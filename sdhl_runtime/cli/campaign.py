@@ -48,7 +48,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, default=Path("build") / "campaign",
                    help="output folder (default build/campaign)")
     p.add_argument("--keep-runs", action="store_true", help="also write every run's can.log, CSV and metrics")
-    p.add_argument("--no-generate", action="store_true", help="do not build a missing solver, fail instead")
+    p.add_argument("--no-generate", action="store_true", help="do not build a missing or stale solver, fail instead")
     add_build_dir(p)
     add_json(p)
     p.set_defaults(func=run)
@@ -88,6 +88,13 @@ def _jobs(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[Any]]:
         raise ConfigError("--duration", f"must be > 12 s (10 s of cruise come first), got {args.duration}")
     if args.workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
+    if not 1 <= args.followers <= 8:
+        raise ConfigError("--followers", f"must be in 1..8, got {args.followers}")
+    for sched in schedules:
+        named = [k for f in sched.faults for k in f.followers]
+        if named and max(named) > args.followers:
+            raise ConfigError("--followers", f"schedule {sched.name!r} needs follower {max(named)}; "
+                                             f"got {args.followers} followers")
     jobs = []
     for sched in schedules:
         for controller in controllers:
@@ -199,7 +206,7 @@ def summarize(results: list[dict[str, Any]], schedules: list[Any]) -> dict[str, 
             "rejected_frames": sum(sum(r["rejected_frames"].values()) for r in runs),
         })
     verdict: dict[str, Any] = {}
-    for controller in sorted({r["controller"] for r in results}):
+    for controller in sorted({r["controller"] for r in results}, key=lambda c: (c != "sdhl", c)):
         mine = [r for r in results if r["controller"] == controller]
         missed = sorted({f"{r['fault']}/{f['label']} (case {r['case']}, seed {r['seed']})" for r in mine
                          for f in r["faults"] if f["expect"] == "detect" and not f["detected"]})
@@ -303,15 +310,35 @@ class _Progress:
             self.bar.close()
 
 
+def _ensure_solvers(controllers: list[str], build_dir: Path, allow_generate: bool) -> None:
+    """Every run loads the same libraries: build a missing or stale one (spec hash) once, before the pool starts."""
+    import json
+
+    from ..config import SdhlConfig, spec_hash
+    from ..errors import SolverError
+    from ..solver import library_path
+
+    for controller in controllers:
+        config = SdhlConfig(controller=controller)
+        lib = library_path(config, build_dir)
+        try:
+            current = json.loads(lib.with_name("manifest.json").read_text()).get("spec_hash") == spec_hash(config)
+        except (OSError, ValueError):
+            current = False
+        if current and lib.exists():
+            continue
+        if not allow_generate:
+            raise SolverError(f"solver {lib.parent} is missing or stale; run `sdhl generate --controller {controller}`")
+        from codegen.generate import build
+
+        print(f"sdhl campaign: building solver {config.solver_name}", file=sys.stderr)
+        build(config, build_dir)
+
+
 def run(args: argparse.Namespace) -> int:
     writable_dir(args.out)
     jobs, schedules = _jobs(args)
-    from sdhl_runtime.config import SdhlConfig
-
-    from .sil import _ensure_solver
-
-    for controller in sorted({j["controller"] for j in jobs}):
-        _ensure_solver(SdhlConfig(controller=controller), args.build_dir, not args.no_generate)
+    _ensure_solvers(sorted({j["controller"] for j in jobs}), args.build_dir, not args.no_generate)
 
     def on_term(signum: int, frame: Any) -> None:
         raise KeyboardInterrupt
