@@ -769,6 +769,10 @@ HEADLINE: tuple[dict[str, Any], ...] = (
      "paper": "+7.76 % safety", "paper_pct": None, "better": "lower"},
     {"key": "oscillation_transfer", "label": "Oscillation transfer O_t (paper: < 1 in every case)",
      "paper": "< 1", "paper_pct": None, "better": "lower"},
+    {"key": "rms_jerk.f1", "label": "RMS jerk, follower 1 (ours; not in the paper)", "paper": "–",
+     "paper_pct": None, "better": "lower"},
+    {"key": "string_stability_gain", "label": "Peak spectral gain F2/F1 (ours; not in the paper)", "paper": "–",
+     "paper_pct": None, "better": "lower"},
 )
 
 
@@ -891,6 +895,8 @@ def checks(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> dict
             "runs_string_gain_above_1": sum(1 for v in ss if v > 1.0),
             "runs_with_string_gain": len(ss),
             "mode_changes": modes,
+            "tree_depth_min": min((int(r["metrics"]["tree_depth"]["min"]) for _, r in runs
+                                   if (r["metrics"].get("tree_depth") or {}).get("min") is not None), default=None),
             "deadline_misses": sum(int(r["metrics"].get("deadline_misses") or 0) for _, r in runs),
             "missed_commands": sum(int(r["metrics"].get("missed_commands") or 0) for _, r in runs),
         }

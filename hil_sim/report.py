@@ -398,7 +398,7 @@ def fig_headline(doc: dict[str, Any], path: Path) -> Path:
 
 TABLE_KEYS = ("accel_range.f1", "accel_range.f2", "fft_mean_magnitude.mean", "fft_mean_frequency.mean",
               "min_ps.min", "max_inverse_ttc.max", "min_gap.min", "oscillation_transfer", "string_stability_gain",
-              "rms_jerk.f1", "time_below_safety_gap.total")
+              "rms_jerk.f1", "time_below_safety_gap.total", "tree_depth.median", "compute_time_us.median")
 
 
 def _cell_table(doc: dict[str, Any], cells: list[dict[str, Any]], key: str) -> list[str]:
@@ -529,7 +529,19 @@ def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: d
           f"from every MOE",
           f"- executor: {camp['executor']}; wall time of this invocation {camp['wall_s']:.0f} s"
           + (f", {camp['runs_per_s']:.2f} runs/s" if camp.get("runs_per_s") else ""),
-          f"- solvers: {camp['solvers']}", f"- driver parameters: {camp['driver']}", ""]
+          f"- solvers: {camp['solvers']}", f"- driver parameters: {camp['driver']}"]
+    code = camp.get("code") or {}
+    if code.get("commit"):
+        L.append(f"- code: commit {code['commit'][:10]}, {code.get('modified_files')} tracked file(s) modified")
+    timed = [i for i in camp.get("invocations", []) if i.get("executed")]
+    if timed:
+        L.append("- invocations that ran simulations (wall time of the campaign phase, load average at the end):")
+        for i in timed:
+            rate = f", {i['runs_per_s']:.2f} runs/s" if i.get("runs_per_s") else ""
+            L.append(f"  - {i['finished']}: {i['executed']} runs in {i['wall_s']:.0f} s{rate} "
+                     f"({i['executor']}; load {', '.join(str(x) for x in i.get('load_average', []))})"
+                     + (" — interrupted" if i.get("interrupted") else ""))
+    L.append("")
     if camp.get("interrupted"):
         L += ["**The campaign was interrupted: the tables cover the finished runs only.**", ""]
 
@@ -621,51 +633,142 @@ def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: d
     return L
 
 
-def setup_notes(doc: dict[str, Any]) -> list[str]:
-    """Why our figures can differ from the paper's: the set-up differences that matter, with the evidence the
-    campaign itself gives (so the text stays true when the numbers change)."""
+def _cell_means(doc: dict[str, Any], key: str) -> list[tuple[dict[str, Any], float, float]]:
+    """(cell, SDHL mean, baseline mean) of ``key`` for every cell where both exist."""
+    out = []
+    for c in _cells(doc):
+        s, b = _agg(doc, c["cell"], "sdhl"), _agg(doc, c["cell"], "baseline")
+        if s and b and s["metrics"][key]["mean"] is not None and b["metrics"][key]["mean"] is not None:
+            out.append((c, s["metrics"][key]["mean"], b["metrics"][key]["mean"]))
+    return out
+
+
+def _period_span(doc: dict[str, Any]) -> str:
+    periods = [4 * c["range"] / c["accel"] for c in _cells(doc) if c["case"] == 1]
+    return f"{min(periods):.3g}-{max(periods):.3g} s" if periods else "–"
+
+
+def _settle_noise(details: dict[tuple[str, str], dict[str, Any]], settle: float) -> dict[str, float]:
+    """Mean over the stored runs of follower 1's acceleration std in the settle period (only the leader's noise
+    acts there), per controller."""
+    out: dict[str, list[float]] = {}
+    for (_, ctrl), rec in details.items():
+        a = _arr(rec["series"]["a"])
+        t = np.arange(a.shape[0]) * rec["series"]["dt"]
+        rows = (t >= 1.0) & (t < settle - 1e-9)
+        if np.count_nonzero(rows) > 5:
+            out.setdefault(ctrl, []).append(float(np.std(a[rows, 2])))
+    return {c: float(np.mean(v)) for c, v in out.items()}
+
+
+def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]] | None = None) -> list[str]:
+    """Where SDHL is weaker than the paper says, and why our figures can differ from the paper's: written from the
+    campaign's own numbers, so the text stays true when they change."""
     chk = doc["checks"]
     camp = doc["campaign"]
-    lines = ["### Why the numbers differ", ""]
+    settle = float(camp["settle"])
+    lines = ["### Where SDHL does worse than the paper reports", ""]
+    gaps = _cell_means(doc, "min_gap.min")
+    if gaps:
+        worse = [(c, s - b) for c, s, b in gaps if s < b]
+        c_worst, d_worst = min(((c, s - b) for c, s, b in gaps), key=lambda x: x[1])
+        s_chk = chk.get("sdhl", {})
+        lines.append(
+            f"- **Minimum following distance.** SDHL's mean minimum gap is below the baseline's in {len(worse)} of "
+            f"{len(gaps)} cells (largest drop {d_worst:+.2f} m, {c_worst['label']}); its lowest over all runs is "
+            f"{_fmt(s_chk.get('min_gap_min'))} m, never near the 5 m safety gap. The SMPC brakes and accelerates "
+            "less (see the acceleration ranges) and so uses the gap as the buffer: its hinge penalises only gap "
+            "errors beyond e = 2 m, i.e. gaps below 13 m, and the quadratic gap weight is traded against the "
+            "probability-weighted input cost. The paper's +5.49 % is not reproduced; with these weights we would "
+            "not expect it.")
+    inv = _cell_means(doc, "max_inverse_ttc.max")
+    if inv:
+        higher = sum(1 for _, s, b in inv if s > b)
+        lines.append(
+            f"- **Closing speed.** The peak 1/TTC is higher for SDHL in {higher} of {len(inv)} cells, consistent "
+            "with its smaller accelerations (the relative speed to the predecessor builds longer before it is "
+            "cancelled). Every TTC stays far above the P_s = 0.5 level of 2.2 s (next section).")
+    s_chk = chk.get("sdhl")
+    if s_chk and s_chk.get("runs_with_ot"):
+        ots = _cell_means(doc, "oscillation_transfer")
+        above = [(c, s) for c, s, _ in ots if s >= 1.0]
+        lines.append(
+            f"- **O_t < 1 in every case** (paper) does not hold: SDHL has O_t >= 1 in "
+            f"{s_chk['runs_with_ot'] - s_chk['runs_ot_below_1']} of {s_chk['runs_with_ot']} runs (largest "
+            f"{_fmt(s_chk['ot_max'])}, {s_chk['ot_max_at']['cell']}, seed {s_chk['ot_max_at']['seed']})"
+            + (", with a cell mean >= 1 in " + ", ".join(f"{c['label']} ({m:.3f})" for c, m in above)
+               if above else "")
+            + (" (oscillation period 4R/A: " + ", ".join(f"{4 * c['range'] / c['accel']:.3g} s" for c, _ in above
+                                                          if c["case"] == 1)
+               + "; the grid's Case 1 periods span " + _period_span(doc) + ")"
+               if any(c["case"] == 1 for c, _ in above) else "")
+            + ". The amplification is mild but repeatable over seeds; we have not traced its cause."
+            + (f" (Baseline: O_t < 1 in {chk['baseline']['runs_ot_below_1']} of {chk['baseline']['runs_with_ot']} "
+               "runs.)" if "baseline" in chk else ""))
+    if s_chk and s_chk.get("runs_with_string_gain"):
+        lines.append(
+            f"- **Frequency-domain string stability** (our check, not in the paper): the peak Welch gain "
+            f"|A2(f)/A1(f)| exceeds 1 in {s_chk['runs_string_gain_above_1']} of {s_chk['runs_with_string_gain']} "
+            f"SDHL runs (baseline: {chk.get('baseline', {}).get('runs_string_gain_above_1', '–')} of "
+            f"{chk.get('baseline', {}).get('runs_with_string_gain', '–')}); see fig_string_gain.png. Case 2 is a "
+            "single transient, where the estimate rests on few segments; O_t (ranges) and the spectral peak can "
+            "disagree because the peak may sit where follower 1 has little energy.")
+    lines += ["", "### Why the numbers differ from the paper's", ""]
     ps = [(c, v["min_ps_min"]) for c, v in chk.items() if v.get("min_ps_min") is not None]
     if ps:
         worst = min(p for _, p in ps)
-        ttc = PS_B * -1.0 + math.log(worst / (PS_C - worst)) / PS_W if 0.0 < worst < PS_C else math.inf
+        ttc = -PS_B + math.log(worst / (PS_C - worst)) / PS_W if 0.0 < worst < PS_C else math.inf
         lines.append(
             f"- **P_s is saturated here.** The lowest minimum P_s over every run of both controllers is "
             f"{_fmt(worst, 6)} (TTC ≈ {_fmt(ttc)} s); P_s = 1/(1 + e^(2.2 − TTC)) is within 1e-3 of 1 for any "
             "TTC above 9 s, so the minimum and the time-mean P_s hardly move and their relative changes are near 0 "
             "whatever the controller does. The paper's +22.12 % needs baseline minima well below 1, i.e. TTCs of a "
             "few seconds: its followers closed in much faster than ours do (its initial gaps, actuator lag or "
-            "baseline tuning must differ; none is given). The peak 1/TTC (fig_inverse_ttc.png) is the same "
+            "baseline tuning must differ; none is given). The peak 1/TTC (fig_inverse_ttc.png) carries the same "
             "information without the saturation.")
+    noise = _settle_noise(details or {}, settle)
+    noise_text = ""
+    if "sdhl" in noise and "baseline" in noise:
+        noise_text = (f" In the settle period, where nothing but that noise acts, follower 1's acceleration has a "
+                      f"standard deviation of {noise['baseline']:.3f} m/s² with the baseline and "
+                      f"{noise['sdhl']:.3f} m/s² with SDHL (mean over the stored runs).")
+    jerk = _cell_means(doc, "rms_jerk.f1")
+    jerk_text = ""
+    if jerk:
+        jerk_text = (f" Follower 1's RMS jerk is {np.mean([s for _, s, _ in jerk]):.2f} m/s³ with SDHL against "
+                     f"{np.mean([b for _, _, b in jerk]):.2f} m/s³ with the baseline (mean over cells).")
+    red = _cell_means(doc, "accel_range.f1")
+    reduction_text = ""
+    if len(red) >= 2:
+        rel = sorted(((c, 100.0 * (s - b) / b) for c, s, b in red if b), key=lambda x: x[1])
+        reduction_text = (f" Follower 1's range falls most in {rel[0][0]['label']} ({rel[0][1]:+.0f} %) and least in "
+                          f"{rel[-1][0]['label']} ({rel[-1][1]:+.0f} %).")
+    depths = _cell_means(doc, "tree_depth.median")
+    depth_text = "see the per-cell tables"
+    if depths:
+        dmin = min(d for _, d, _ in depths)
+        dmax = max(d for _, d, _ in depths)
+        depth_text = (f"the per-cell mean of the median depth is {dmin:.1f}-{dmax:.1f} of the 10-step horizon, "
+                      f"lowest minimum {chk.get('sdhl', {}).get('tree_depth_min', '–')} (per-cell tables)")
     lines += [
-        "- **Choices the paper does not make for us** (documented in the config and profiles): actuator lag "
-        "τ_a = 0.4 s, 7 leader-acceleration intervals (the equilibrium mean is not on an interval edge, so the "
-        "50-node tree reaches the full 10-step horizon, median depth in the per-cell tables), vehicle length 4.5 m, "
-        f"{camp['settle']:g} s of settle at 17 m/s before the manoeuvre, a triangle-wave Case 1 without holds, "
-        "Case 2 holding the low speed to the end, and 60 s runs. Magnitudes of every MOE depend on these.",
         "- **The human leader's noise is white in acceleration** (eq. 11-12: σ0·√v·ΔW each 0.1 s step, about "
         "0.39 m/s² standard deviation at 17 m/s). The baseline holds the *measured* leader acceleration over its "
-        "horizon, so it reacts to every noise sample; the SMPC weighs the whole discretised distribution. This "
-        "difference drives most of the gap in acceleration range and oscillation frequency between the two "
-        "controllers here, more than the background HV's manoeuvre does.",
+        "horizon, so it reacts to every noise sample; the SMPC weighs the whole discretised distribution."
+        + noise_text + jerk_text + " So part of the acceleration-range and frequency reductions comes from the "
+        "leader's noise, not from the background HV's manoeuvre." + reduction_text,
+        "- **Choices the paper does not make for us** (documented in the config and profiles): actuator lag "
+        "τ_a = 0.4 s, 7 leader-acceleration intervals (the equilibrium mean is not on an interval edge, so the "
+        f"50-node tree reaches deep: {depth_text}), vehicle length 4.5 m, "
+        f"{settle:g} s of settle at 17 m/s before the manoeuvre, a triangle-wave Case 1 without holds, "
+        "Case 2 holding the low speed to the end, 60 s runs. The magnitudes of every MOE depend on these.",
         "- **The FFT magnitude scales with 1/n** for narrow-band signals: ours are over the 50 s after the settle "
-        "period; only the relative changes are comparable with the paper.",
+        "period; only the relative changes compare with the paper.",
         "- **Computation time**: ours is generated C with a structure-exploiting interior-point QP, measured on a "
-        "shared 2-core VM; the paper's is MATLAB quadprog on an i5-13500H. Only the trend with tree size compares.",
+        "shared 2-core VM; the paper's is MATLAB quadprog on an i5-13500H. Two orders of magnitude apart; only the "
+        "growth with tree size compares. Isolated maxima of a few ms, with the p99 near the median, are most "
+        "likely the VM's scheduling.",
         "- **Perceived and actual safety**: the paper quotes these two aggregates besides the minimum P_s and the "
         "minimum distance without a definition we can reproduce; our proxies (time-mean P_s, peak 1/TTC) are named "
         "in the table.",
     ]
-    s = chk.get("sdhl")
-    if s and s.get("runs_with_ot"):
-        lines.append(f"- **O_t < 1 in every case** (paper): SDHL has O_t < 1 in {s['runs_ot_below_1']} of "
-                     f"{s['runs_with_ot']} runs (largest {_fmt(s['ot_max'])}, {s['ot_max_at']['cell']}, seed "
-                     f"{s['ot_max_at']['seed']}).")
-    if s and s.get("runs_with_string_gain"):
-        lines.append(f"- **Frequency-domain string stability** (ours, not in the paper): the peak spectral gain of "
-                     f"follower 2 over follower 1 exceeds 1 in {s['runs_string_gain_above_1']} of "
-                     f"{s['runs_with_string_gain']} SDHL runs. O_t compares acceleration *ranges*; the spectral gain "
-                     "can exceed 1 at a frequency where follower 1 has little energy even when O_t < 1.")
     return lines

@@ -196,6 +196,8 @@ def test_rerun_resumes_and_redoes_only_missing_runs(campaign: Path, build_dir: P
     summary = json.loads(proc.stdout)
     assert (summary["runs_executed_now"], summary["runs_reused"]) == (2, 6)
     assert not list((campaign / "runs").glob(".*.tmp"))
+    log = [json.loads(line) for line in (campaign / "invocations.jsonl").read_text().splitlines()]
+    assert [entry["executed"] for entry in log[-2:]] == [8, 2]  # the timing of earlier invocations is kept
     after = {p.name: json.loads(p.read_text()) for p in (campaign / "runs").glob("*.json")}
     assert set(after) == set(before)
     for name in (runs[0].name, runs[1].name):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from pathlib import Path
@@ -140,6 +141,27 @@ def _compute_time(args: argparse.Namespace, config: Any, build_dir: Path, record
     return result
 
 
+def _log_invocation(out: Path, outcome: Any) -> list[dict[str, Any]]:
+    """Append this invocation's timing to ``OUT/invocations.jsonl`` and return the whole log: a resumed or
+    report-only rerun must not hide how long the runs took when they were executed."""
+    import time
+
+    entry = {"finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "executed": outcome.executed,
+             "reused": outcome.reused, "failed": len(outcome.failed), "interrupted": outcome.interrupted,
+             "wall_s": round(outcome.wall_s, 3), "runs_per_s": outcome.runs_per_s, "executor": outcome.executor,
+             "load_average": [round(x, 2) for x in os.getloadavg()]}
+    path = out / "invocations.jsonl"
+    with path.open("a") as fh:
+        fh.write(json.dumps(entry) + "\n")
+    log = []
+    for line in path.read_text().splitlines():
+        try:
+            log.append(json.loads(line))
+        except ValueError:
+            continue  # a line torn by a crash
+    return log
+
+
 def _code_version() -> dict[str, Any]:
     """The checkout's commit and how many tracked files differ from it (the runs used the working tree)."""
     import subprocess
@@ -189,6 +211,7 @@ def run(args: argparse.Namespace) -> int:
         pool.close()
         signal.signal(signal.SIGTERM, previous)
 
+    invocations = _log_invocation(args.out, outcome)
     durations = sorted({settings.run_duration(c) for c in cells})
     campaign = {
         "grid": args.grid, "seeds": args.seeds, "settle": settings.settle, "n_followers": settings.n_followers,
@@ -201,6 +224,7 @@ def run(args: argparse.Namespace) -> int:
           f"alpha {config.driver.alpha:g}, sigma0 {config.driver.sigma0:g}, {config.driver.intervals} intervals)",
         "cells": [{"cell": c.id, **c.describe(), "note": c.note} for c in cells],
         "tree_cell": settings.tree_cell, "tree_time": settings.tree_time, "code": _code_version(),
+        "invocations": invocations,
     }
     compute = profile
     if compute is None and outcome.records and not outcome.interrupted:
@@ -209,8 +233,8 @@ def run(args: argparse.Namespace) -> int:
     ev.write_json_atomic(args.out / "metrics.json", doc)
     written: dict[str, Any] = {"report": None, "figures": []}
     if outcome.records and not outcome.interrupted:  # an interrupted campaign is left quickly: no figures
-        written = write_report(doc, ev.details(specs, outcome.records), args.out, notes=setup_notes(doc),
-                               figures=not args.no_figures)
+        details = ev.details(specs, outcome.records)
+        written = write_report(doc, details, args.out, notes=setup_notes(doc, details), figures=not args.no_figures)
 
     summary = {
         "out": str(args.out), "metrics": str(args.out / "metrics.json"), **written,
