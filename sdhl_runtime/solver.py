@@ -151,7 +151,8 @@ class Controller:
         info = self._info
         u = self._U[:]
         if code != 0 or not math.isfinite(u[0]):
-            return self._fallback_result(s, STATUS_NAMES.get(code, f"code_{code}"), info)
+            reason = "non_finite" if code == 0 else STATUS_NAMES.get(code, f"code_{code}")
+            return self._fallback_result(s, reason, info)
         return StepResult(u[0], tuple(u), info[INFO_OBJECTIVE], "ok", int(info[INFO_ITERS]), int(info[INFO_NODES]),
                           int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE], info[INFO_T_CONDENSE],
                           info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]))

@@ -249,6 +249,16 @@ def test_solver_fault_returns_bounded_fallback_and_says_so():
     r = ctrl.step(STATES[0])
     assert r.status == "fallback:numerical"
     assert SDHL.vehicle.a_min <= r.u0 <= SDHL.vehicle.a_max
+    # A solver that claims success but leaves a non-finite command
+    def nan_step(*args):
+        ctrl._U[0] = float("nan")  # noqa: SLF001
+        return 0
+
+    ctrl._step = nan_step  # noqa: SLF001
+    r = ctrl.step(STATES[0])
+    assert r.status == "fallback:non_finite"
+    assert SDHL.vehicle.a_min <= r.u0 <= SDHL.vehicle.a_max
+    ctrl._step = lambda *args: 2  # noqa: SLF001
     # closing fast on a short gap: the fallback brakes
     r = ctrl.step(ControllerInput(1, 20.0, 0.0, 10.0, 0.0, 8.0, 19.4, 0.0, 10.0, 0.0, 8.0))
     assert r.u0 == SDHL.vehicle.a_min
