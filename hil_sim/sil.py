@@ -31,7 +31,6 @@ partial, with the error named in ``metrics["error"]``; it is then raised as :cla
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import signal
@@ -51,6 +50,7 @@ from can_dbc import AccelCommand, EgoRangeRate, EgoSensors, LeaderPosition, Lead
 from can_dbc import Fault, VehiclePosition, VehicleState
 from sdhl_runtime.config import SdhlConfig
 from sdhl_runtime.errors import ConfigError, SdhlError
+from sdhl_runtime.jsonio import dumps
 from sdhl_runtime.node import ControllerNode, NodeTiming
 from sdhl_runtime.plausibility import PlausibilityLimits
 from sdhl_runtime.runner import LockstepRunner, drain
@@ -528,21 +528,8 @@ def _describe(error: BaseException, stop_signal: int | None) -> str:
 def _write_json(path: Path, obj: Any) -> None:
     """Write ``obj`` as JSON atomically (a reader never sees half a file)."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(_json_safe(obj), indent=2, allow_nan=False) + "\n")
+    tmp.write_text(dumps(obj) + "\n")
     os.replace(tmp, path)
-
-
-def _json_safe(obj: Any) -> Any:
-    """NaN/inf become null so every JSON reader can parse metrics.json."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _json_safe(obj.item())
-    return obj
 
 
 class _NullWriter:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import os
 import sys
 from pathlib import Path
@@ -12,6 +10,7 @@ from typing import Any
 
 from ..config import SdhlConfig, load_driver_params
 from ..errors import ConfigError
+from ..jsonio import dumps
 
 DEFAULT_BUILD_DIR = Path("build") / "solvers"
 
@@ -55,21 +54,6 @@ def writable_dir(path: Path, field: str = "--out") -> Path:
     if not os.access(path, os.W_OK):
         raise ConfigError(field, f"{path} is not writable")
     return path
-
-
-def _finite(obj: Any) -> Any:
-    """JSON has no NaN/inf: write them as null so every consumer can parse the output."""
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    return obj
-
-
-def dumps(obj: Any, indent: int | None = 2) -> str:
-    return json.dumps(_finite(obj), indent=indent, allow_nan=False)
 
 
 def print_json(obj: Any) -> None:
