@@ -150,3 +150,28 @@ def build(config: SdhlConfig, out: Path, force: bool = False) -> BuiltSolver:
     }
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
     return BuiltSolver(directory, library, manifest_path, reused=False)
+
+
+def ensure_built(config: SdhlConfig, out: Path, allow_generate: bool = True, who: str = "sdhl") -> Path:
+    """The library of ``config`` under ``out``, (re)built when missing or when its manifest's spec hash is not
+    the configuration's; ``SolverError`` when that is needed but ``allow_generate`` is false. casadi is imported
+    only when something is built."""
+    from sdhl_runtime.errors import SolverError
+    from sdhl_runtime.solver import library_path
+
+    lib = library_path(config, out)
+    try:
+        current = json.loads(lib.with_name("manifest.json").read_text()).get("spec_hash") if lib.exists() else None
+    except (OSError, ValueError):
+        current = None
+    if current == spec_hash(config):
+        return lib
+    if not allow_generate:
+        state = "missing" if current is None else f"built for spec {current}, not {spec_hash(config)}"
+        raise SolverError(f"solver {lib.parent} is {state}; run `sdhl generate --controller {config.controller} "
+                          f"--nodes {config.tree.n_max} --out {out}` or drop --no-generate")
+    import sys
+
+    print(f"{who}: building solver {config.solver_name} in {out}", file=sys.stderr)
+    build(config, out)
+    return lib

@@ -178,27 +178,10 @@ class Settings:
 
 
 def ensure_solver(config: SdhlConfig, build_dir: Path, allow_generate: bool = True) -> Path:
-    """The library of ``config`` in ``build_dir``, (re)built when it is missing or its manifest's spec hash is not
-    the configuration's (codegen is imported only then); SolverError when that is needed but not allowed."""
-    from sdhl_runtime.errors import SolverError
-    from sdhl_runtime.solver import library_path
+    """The library of ``config``, (re)built when missing or stale (see ``codegen.generate.ensure_built``)."""
+    from codegen.generate import ensure_built
 
-    lib = library_path(config, build_dir)
-    try:
-        current = json.loads(lib.with_name("manifest.json").read_text()).get("spec_hash") if lib.exists() else None
-    except (OSError, ValueError):
-        current = None
-    if current == spec_hash(config):
-        return lib
-    if not allow_generate:
-        state = "missing" if current is None else f"built for spec {current}, not {spec_hash(config)}"
-        raise SolverError(f"solver {lib.parent} is {state}; run `sdhl generate --controller {config.controller} "
-                          f"--nodes {config.tree.n_max} --build-dir {build_dir}` or drop --no-generate")
-    from codegen.generate import build
-
-    print(f"sdhl evaluate: building solver {config.solver_name} in {build_dir}", file=sys.stderr)
-    build(config, build_dir)
-    return lib
+    return ensure_built(config, build_dir, allow_generate, who="sdhl evaluate")
 
 
 def file_digest(path: Path) -> str:

@@ -195,3 +195,21 @@ def test_benchmark_sixty_seconds_two_followers_lockstep(build_dir):
     wall = time.perf_counter() - t0
     print(f"\nSIL 60 s x 2 followers lock-step: {wall:.2f} s wall, {60.0 / wall:.0f}x real time")
     assert math.isfinite(wall) and res.metrics["steps"] == 600
+
+
+def test_sil_rebuilds_a_stale_solver_or_refuses_with_no_generate(build_dir, tmp_path):
+    """A library of another spec (here: other driver parameters) is never run: rebuilt, or refused in one line."""
+    import shutil
+
+    shutil.copytree(build_dir / "sdhl_n50", tmp_path / "b" / "sdhl_n50")
+    params = tmp_path / "params.json"
+    params.write_text(json.dumps({"driver": {"v0": 20.5, "beta": 1.8, "s_c": 5.5, "alpha": 2.6, "sigma0": 0.35}}))
+    base = [sys.executable, "-m", "sdhl_runtime.cli", "sil", "--duration", "11", "--followers", "1",
+            "--out", str(tmp_path / "o"), "--build-dir", str(tmp_path / "b"), "--driver-params", str(params)]
+    refused = subprocess.run([*base, "--no-generate"], capture_output=True, text=True, cwd=ROOT)
+    assert refused.returncode == 2 and "built for spec" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
+    rebuilt = subprocess.run(base, capture_output=True, text=True, cwd=ROOT)
+    assert rebuilt.returncode == 0, rebuilt.stderr
+    manifest = json.loads((tmp_path / "b" / "sdhl_n50" / "manifest.json").read_text())
+    assert manifest["params"]["driver"]["v0"] == 20.5

@@ -312,27 +312,12 @@ class _Progress:
 
 def _ensure_solvers(controllers: list[str], build_dir: Path, allow_generate: bool) -> None:
     """Every run loads the same libraries: build a missing or stale one (spec hash) once, before the pool starts."""
-    import json
+    from codegen.generate import ensure_built
 
-    from ..config import SdhlConfig, spec_hash
-    from ..errors import SolverError
-    from ..solver import library_path
+    from ..config import SdhlConfig
 
     for controller in controllers:
-        config = SdhlConfig(controller=controller)
-        lib = library_path(config, build_dir)
-        try:
-            current = json.loads(lib.with_name("manifest.json").read_text()).get("spec_hash") == spec_hash(config)
-        except (OSError, ValueError):
-            current = False
-        if current and lib.exists():
-            continue
-        if not allow_generate:
-            raise SolverError(f"solver {lib.parent} is missing or stale; run `sdhl generate --controller {controller}`")
-        from codegen.generate import build
-
-        print(f"sdhl campaign: building solver {config.solver_name}", file=sys.stderr)
-        build(config, build_dir)
+        ensure_built(SdhlConfig(controller=controller), build_dir, allow_generate, who="sdhl campaign")
 
 
 def run(args: argparse.Namespace) -> int:

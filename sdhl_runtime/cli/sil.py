@@ -63,14 +63,9 @@ def _profile(args: argparse.Namespace) -> Any:
 
 
 def _ensure_solver(config: Any, build_dir: Path, allow_generate: bool) -> None:
-    from ..solver import library_path
+    from codegen.generate import ensure_built
 
-    if library_path(config, build_dir).exists() or not allow_generate:
-        return
-    from codegen.generate import build
-
-    print(f"sdhl sil: building solver {config.solver_name} (first use)", file=sys.stderr)
-    build(config, build_dir)
+    ensure_built(config, build_dir, allow_generate, who="sdhl sil")
 
 
 def _progress(enabled: bool, label: str):  # type: ignore[no-untyped-def]
