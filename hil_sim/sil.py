@@ -31,6 +31,7 @@ partial, with the error named in ``metrics["error"]``; it is then raised as :cla
 from __future__ import annotations
 
 import csv
+import gc
 import math
 import os
 import signal
@@ -373,6 +374,10 @@ class SilRun:
         late = 0
         error: BaseException | None = None
         restore = self._install_signals() if o.handle_signals else None
+        # Everything built so far lives for the whole run: keep it out of the cyclic collector, whose full
+        # passes over a large heap otherwise show up as rare multi-millisecond steps (real-time practice).
+        gc.collect()
+        gc.freeze()
         try:
             for n in range(n_steps):
                 if self._stop_signal is not None:
@@ -390,6 +395,7 @@ class SilRun:
         except BaseException as exc:  # noqa: BLE001 - the files below are written whatever ended the run
             error = exc
         finally:
+            gc.unfreeze()  # a campaign worker runs many SILs: nothing stays frozen after its run
             self._finishing = True  # from here on a signal is noted, never raised: the files must be whole
             wall = time.perf_counter() - wall0
             try:

@@ -8,6 +8,7 @@ tested without waiting.
 
 from __future__ import annotations
 
+import gc
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -101,6 +102,14 @@ class RealtimeRunner:
         self.timing = TimingStats(budget_ns)
 
     def run(self, n_steps: int, on_step: Callable[[int, list[can.Message]], None] | None = None) -> TimingStats:
+        gc.collect()
+        gc.freeze()  # long-lived objects out of the cyclic collector: no full-heap pauses inside a period
+        try:
+            return self._run(n_steps, on_step)
+        finally:
+            gc.unfreeze()
+
+    def _run(self, n_steps: int, on_step: Callable[[int, list[can.Message]], None] | None) -> TimingStats:
         t0 = self.clock()
         for n in range(n_steps):
             deadline = t0 + n * self.period_ns
