@@ -216,6 +216,21 @@ def _build(segments: Sequence[tuple[float, float]], duration: float) -> tuple[li
     return breaks, accels
 
 
+def _range_speed_settle_duration(
+    range_: float, cruise_speed: float, settle: float, duration: float
+) -> tuple[float, float, float, float]:
+    """The checks both Table 1 profiles share: 0 < range < cruise speed, settle >= 0, duration > settle."""
+    r = _positive("range", range_)
+    v = _positive("cruise_speed", cruise_speed)
+    settle = _non_negative("settle", settle)
+    dur = _positive("duration", duration)
+    if r >= v:
+        raise ConfigError("range", f"must be below the cruise speed {v} m/s so the speed stays positive, got {r}")
+    if dur <= settle:
+        raise ConfigError("duration", f"must exceed the settle time {settle} s, got {dur}")
+    return r, v, settle, dur
+
+
 class OscillationProfile(PiecewiseAccelProfile):
     """Case 1 (Table 1): triangle wave of amplitude ``range`` around ``cruise_speed`` at acceleration ``+-accel``.
 
@@ -235,17 +250,8 @@ class OscillationProfile(PiecewiseAccelProfile):
         hold: float = 0.0,
     ) -> None:
         a = _positive("accel", accel)
-        r = _positive("range", range)
-        v = _positive("cruise_speed", cruise_speed)
-        settle = _non_negative("settle", settle)
+        r, v, settle, dur = _range_speed_settle_duration(range, cruise_speed, settle, duration)
         hold = _non_negative("hold", hold)
-        dur = _positive("duration", duration)
-        if r >= v:
-            raise ConfigError(
-                "range", f"must be below the cruise speed {v} m/s so the speed stays positive, got {r}"
-            )
-        if dur <= settle:
-            raise ConfigError("duration", f"must exceed the settle time {settle} s, got {dur}")
         segments: list[tuple[float, float]] = [(0.0, settle), (a, r / a), (0.0, hold)]
         # Enough ramps to cover the duration; ``_build`` cuts the surplus. (``range`` is a parameter here.)
         n_ramps = math.ceil((dur - settle) / (2.0 * r / a + hold)) + 1
@@ -285,16 +291,7 @@ class BrakingProfile(PiecewiseAccelProfile):
         a = _finite("accel", accel)
         if a >= 0.0:
             raise ConfigError("accel", f"Case 2 brakes: must be < 0, got {a}")
-        r = _positive("range", range)
-        v = _positive("cruise_speed", cruise_speed)
-        settle = _non_negative("settle", settle)
-        dur = _positive("duration", duration)
-        if r >= v:
-            raise ConfigError(
-                "range", f"must be below the cruise speed {v} m/s so the speed stays positive, got {r}"
-            )
-        if dur <= settle:
-            raise ConfigError("duration", f"must exceed the settle time {settle} s, got {dur}")
+        r, v, settle, dur = _range_speed_settle_duration(range, cruise_speed, settle, duration)
         segments: list[tuple[float, float]] = [(0.0, settle), (a, r / -a)]
         if recover_after is not None:
             hold = _non_negative("recover_after", recover_after)
