@@ -35,6 +35,9 @@ from typing import overload
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from sdhl_runtime.config import finite_number as _finite
+from sdhl_runtime.config import non_negative_number as _non_negative
+from sdhl_runtime.config import positive_number as _positive
 from sdhl_runtime.errors import ConfigError
 
 FloatArray = NDArray[np.float64]
@@ -47,29 +50,6 @@ PAPER_GRID: tuple[tuple[int, float, float], ...] = tuple(
     [(1, a, r) for a in (1.0, 2.0, 3.0) for r in (1.0, 2.0, 3.0)]
     + [(2, a, r) for a in (-4.0, -5.0, -6.0) for r in (3.0, 4.0, 5.0)]
 )
-
-
-def _finite(name: str, value: object) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise ConfigError(name, f"must be a number, got {value!r}")
-    out = float(value)
-    if not math.isfinite(out):
-        raise ConfigError(name, f"must be finite, got {value!r}")
-    return out
-
-
-def _positive(name: str, value: object) -> float:
-    out = _finite(name, value)
-    if out <= 0.0:
-        raise ConfigError(name, f"must be > 0, got {out}")
-    return out
-
-
-def _non_negative(name: str, value: object) -> float:
-    out = _finite(name, value)
-    if out < 0.0:
-        raise ConfigError(name, f"must be >= 0, got {out}")
-    return out
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -37,8 +38,9 @@ from .errors import ConfigError
 GENERATOR_VERSION = "1.1.0"
 
 
-def _check_finite(name: str, value: Any) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+def finite_number(name: str, value: Any) -> float:
+    """``value`` as a float, or a ConfigError naming ``name`` (bools, strings, NaN and inf are refused)."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise ConfigError(name, f"must be a number, got {value!r}")
     value = float(value)
     if not math.isfinite(value):
@@ -46,10 +48,17 @@ def _check_finite(name: str, value: Any) -> float:
     return value
 
 
-def _check_positive(name: str, value: Any) -> float:
-    value = _check_finite(name, value)
+def positive_number(name: str, value: Any) -> float:
+    value = finite_number(name, value)
     if value <= 0.0:
         raise ConfigError(name, f"must be > 0, got {value!r}")
+    return value
+
+
+def non_negative_number(name: str, value: Any) -> float:
+    value = finite_number(name, value)
+    if value < 0.0:
+        raise ConfigError(name, f"must be >= 0, got {value!r}")
     return value
 
 
@@ -73,11 +82,11 @@ class DriverModel:
     intervals: int = 7  # m in eq. 13: number of acceleration intervals per branching
 
     def __post_init__(self) -> None:
-        _check_positive("driver.v0", self.v0)
-        _check_positive("driver.beta", self.beta)
-        _check_positive("driver.s_c", self.s_c)
-        _check_finite("driver.alpha", self.alpha)
-        sigma0 = _check_finite("driver.sigma0", self.sigma0)
+        positive_number("driver.v0", self.v0)
+        positive_number("driver.beta", self.beta)
+        positive_number("driver.s_c", self.s_c)
+        finite_number("driver.alpha", self.alpha)
+        sigma0 = finite_number("driver.sigma0", self.sigma0)
         if sigma0 < 0:
             raise ConfigError("driver.sigma0", f"must be >= 0, got {sigma0}")
         _check_int("driver.intervals", self.intervals, 1, 64)
@@ -96,11 +105,11 @@ class Weights:
         if len(self.Q) != 5:
             raise ConfigError("weights.Q", f"must have 5 entries, got {len(self.Q)}")
         for i, q in enumerate(self.Q):
-            if _check_finite(f"weights.Q[{i}]", q) < 0:
+            if finite_number(f"weights.Q[{i}]", q) < 0:
                 raise ConfigError(f"weights.Q[{i}]", f"must be >= 0, got {q}")
-        _check_positive("weights.R", self.R)
-        _check_finite("weights.e", self.e)
-        if _check_finite("weights.M", self.M) < 0:
+        positive_number("weights.R", self.R)
+        finite_number("weights.e", self.e)
+        if finite_number("weights.M", self.M) < 0:
             raise ConfigError("weights.M", f"must be >= 0, got {self.M}")
 
 
@@ -128,14 +137,14 @@ class Vehicle:
     vehicle_length: float = 4.5  # m (not in the paper)
 
     def __post_init__(self) -> None:
-        _check_positive("vehicle.dt", self.dt)
-        _check_positive("vehicle.tau_a", self.tau_a)
-        a_min = _check_finite("vehicle.a_min", self.a_min)
-        a_max = _check_finite("vehicle.a_max", self.a_max)
+        positive_number("vehicle.dt", self.dt)
+        positive_number("vehicle.tau_a", self.tau_a)
+        a_min = finite_number("vehicle.a_min", self.a_min)
+        a_max = finite_number("vehicle.a_max", self.a_max)
         if not a_min < 0.0 < a_max:
             raise ConfigError("vehicle.a_min", f"need a_min < 0 < a_max, got [{a_min}, {a_max}]")
-        _check_positive("vehicle.desired_gap", self.desired_gap)
-        _check_positive("vehicle.vehicle_length", self.vehicle_length)
+        positive_number("vehicle.desired_gap", self.desired_gap)
+        positive_number("vehicle.vehicle_length", self.vehicle_length)
 
     def desired_leader_gap(self, follower_index: int) -> float:
         """h_L* of follower k: k gaps plus the k-1 vehicles in between."""

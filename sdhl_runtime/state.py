@@ -8,10 +8,10 @@ its object may then be omitted (the leader's speed, acceleration and gap are use
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from .config import finite_number
 from .errors import ConfigError
 
 # Physical plausibility limits of the inputs (beyond them the input is rejected, not clipped).
@@ -57,25 +57,8 @@ class ControllerInput:
         return self
 
 
-def _number(value: Any, field: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(field, f"must be a number, got {json.dumps(value) if _jsonable(value) else value!r}")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ConfigError(field, f"must be finite, got {value}")
-    return value
-
-
-def _jsonable(value: Any) -> bool:
-    try:
-        json.dumps(value)
-    except (TypeError, ValueError):
-        return False
-    return True
-
-
 def _ranged(value: Any, field: str, lo: float, hi: float) -> float:
-    value = _number(value, field)
+    value = finite_number(field, value)
     if not lo <= value <= hi:
         raise ConfigError(field, f"must be in [{lo:g}, {hi:g}], got {value:g}")
     return value
