@@ -34,6 +34,10 @@ def _pick(pairs: list[Pair], k: int) -> list[Pair]:
     return out
 
 
+def _theta(model: DriverModel) -> list[float]:
+    return [model.v0, model.beta, model.s_c, model.alpha]
+
+
 def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
     import matplotlib
 
@@ -42,12 +46,13 @@ def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
     from scipy.stats import norm
 
     pairs = result.validation_pairs or result.train
-    label = "validation" if result.validation_pairs else "training (no holdout)"
+    label = ("validation" if not result.held_out_models else "cross-validated") if result.validation_pairs \
+        else "training (no holdout)"
     shown = _pick(list(pairs), MAX_PAIRS)
-    fitted, paper = result.driver, DriverModel()
-    batch = TrajectoryBatch(shown)
-    sim_fit = batch.simulate([fitted.v0, fitted.beta, fitted.s_c, fitted.alpha])
-    sim_pap = batch.simulate([paper.v0, paper.beta, paper.s_c, paper.alpha])
+    paper = DriverModel()
+    # each pair is replayed by the model that did not see it (cross-validation) or by the one fit
+    sim_fit = [TrajectoryBatch([p]).simulate(_theta(result.model_for(p)))[0] for p in shown]
+    sim_pap = TrajectoryBatch(shown).simulate(_theta(paper))
     written: list[Path] = []
 
     fig, axes = plt.subplots(2, len(shown), figsize=(4.8 * len(shown), 6.4), squeeze=False)
@@ -75,9 +80,14 @@ def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
     plt.close(fig)
     written.append(path)
 
-    samples = one_step_samples(list(pairs), result.fit["smoothing"]["window_s"], result.fit["v_min_likelihood"])
-    theta = np.array([fitted.v0, fitted.beta, fitted.s_c, fitted.alpha])
-    z = residuals(theta, samples) / (fitted.sigma0 * np.sqrt(samples.v * result.fit["dt"]))
+    smooth, v_min, dt = result.fit["smoothing"]["window_s"], result.fit["v_min_likelihood"], result.fit["dt"]
+    speeds, zs_all = [], []
+    for p in pairs:
+        model = result.model_for(p)
+        samples = one_step_samples([p], smooth, v_min)
+        speeds.append(samples.v)
+        zs_all.append(residuals(np.array(_theta(model)), samples) / (model.sigma0 * np.sqrt(samples.v * dt)))
+    z, v_all = np.concatenate(zs_all), np.concatenate(speeds)
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.4))
     lim = float(np.percentile(np.abs(z), 99.5))
     ax1.hist(np.clip(z, -lim, lim), bins=120, density=True, color="tab:blue", alpha=0.7, label="standardised residual")
@@ -98,8 +108,8 @@ def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
     ax2.set_ylabel("residual quantile")
     ax2.set_title("QQ plot")
     ax2.grid(alpha=0.3)
-    bins = np.unique(np.percentile(samples.v, np.linspace(0, 100, 11)))
-    which = np.clip(np.digitize(samples.v, bins) - 1, 0, len(bins) - 2)
+    bins = np.unique(np.percentile(v_all, np.linspace(0, 100, 11)))
+    which = np.clip(np.digitize(v_all, bins) - 1, 0, len(bins) - 2)
     mids = [0.5 * (bins[i] + bins[i + 1]) for i in range(len(bins) - 1)]
     cov90 = [float(np.mean(np.abs(z[which == i]) <= Z90)) if (which == i).any() else np.nan for i in range(len(mids))]
     cov50 = [float(np.mean(np.abs(z[which == i]) <= Z50)) if (which == i).any() else np.nan for i in range(len(mids))]

@@ -33,7 +33,7 @@ import sys
 import time
 import zlib
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -58,7 +58,7 @@ DEFAULT_BOUNDS: dict[str, tuple[float, float]] = {
     "alpha": (0.0, 8.0),
 }
 METHODS = ("de", "mle")
-SIGMA0_ESTIMATORS = ("mle", "coverage90")
+SIGMA0_ESTIMATORS = ("crossfit", "mle", "coverage90")
 GAP_SCALE_FLOOR = 2.0  # m: floor of a pair's mean gap in the normalised RMSE
 SPEED_SCALE_FLOOR = 1.0  # m/s: floor of a pair's mean speed (pairs that mostly stand still)
 COLLISION_WEIGHT = 10.0  # a mean simulated overlap of 10 % of the mean gap costs as much as 100 % NRMSE
@@ -74,7 +74,10 @@ class CalibrationSettings:
     workers: int = 1
     smooth_s: float = 1.0  # Savitzky-Golay window of the follower speed behind the one-step accelerations
     v_min: float = 1.0  # m/s: samples below are excluded from the likelihood (vanishing variance)
-    sigma0_estimator: str = "mle"
+    sigma0_estimator: str = "crossfit"
+    inner_folds: int = 5  # folds of the cross-fitted sigma0
+    folds: int = 0  # > 0: validate by K-fold cross-validation over pairs instead of one holdout
+    nll_weight: float = 0.01  # weight of the one-step NLL per step next to the replay error (method de)
     popsize: int = 15
     maxiter: int = 150
     tol: float = 0.0005
@@ -98,6 +101,12 @@ class CalibrationSettings:
         if self.sigma0_estimator not in SIGMA0_ESTIMATORS:
             raise ConfigError("--sigma0", f"must be one of {', '.join(SIGMA0_ESTIMATORS)}, "
                               f"got {self.sigma0_estimator!r}")
+        if self.inner_folds < 2:
+            raise ConfigError("--inner-folds", f"must be >= 2, got {self.inner_folds}")
+        if self.folds < 0 or self.folds == 1:
+            raise ConfigError("--folds", f"must be 0 (one holdout) or >= 2, got {self.folds}")
+        if not (math.isfinite(self.nll_weight) and self.nll_weight >= 0):
+            raise ConfigError("--nll-weight", f"must be >= 0, got {self.nll_weight}")
         if self.popsize < 2:
             raise ConfigError("--popsize", f"must be >= 2, got {self.popsize}")
         if self.maxiter < 1:
@@ -152,19 +161,34 @@ class TrajectoryTerms:
 
 
 class OneStepTerms:
-    """Per-pair mean of r^2 / (v dt): the weighted mean over pairs is the profiled sigma0^2 (method mle)."""
+    """Per-pair mean of r^2 / (v dt) over the one-step samples (method mle; the likelihood term of method de).
+
+    The multiplicity-weighted mean of these terms over pairs is the profiled MLE of sigma0^2 at theta.
+    """
+
+    CHUNK = 8  # parameter sets per vectorised block (a block holds CHUNK x samples floats)
 
     def __init__(self, samples: OneStepSamples, dt: float) -> None:
         self.s = samples
         self.dt = dt
         self.weights = np.bincount(samples.pair_index, minlength=samples.n_pairs).astype(float)
-        self._safe = np.maximum(self.weights, 1.0)
+        self._nonempty = np.flatnonzero(self.weights > 0)
+        # samples are concatenated pair by pair, so each non-empty pair is one contiguous segment
+        self._starts = np.searchsorted(samples.pair_index, self._nonempty)
+        self._inv_vdt = 1.0 / (samples.v * dt)
 
     def __call__(self, theta: np.ndarray) -> np.ndarray:
-        out = np.empty((theta.shape[0], self.s.n_pairs))
-        for i, th in enumerate(theta):  # one row at a time keeps memory at one sample vector
-            r = self.s.a_next - mean_acceleration(driver_model(th, 0.0), self.s.v, self.s.gap)
-            out[i] = np.bincount(self.s.pair_index, r * r / (self.s.v * self.dt), self.s.n_pairs) / self._safe
+        theta = np.atleast_2d(theta)
+        out = np.zeros((theta.shape[0], self.s.n_pairs))
+        for i in range(0, theta.shape[0], self.CHUNK):
+            th = theta[i : i + self.CHUNK]
+            v0, beta, s_c, alpha = (th[:, j : j + 1] for j in range(4))
+            v_op = v0 / 2.0 * (np.tanh(self.s.gap[None, :] / s_c - alpha) + np.tanh(alpha))
+            r = self.s.a_next[None, :] - beta * (v_op - self.s.v[None, :])
+            r *= r
+            r *= self._inv_vdt[None, :]
+            out[i : i + self.CHUNK, self._nonempty] = (np.add.reduceat(r, self._starts, axis=1)
+                                                       / self.weights[self._nonempty][None, :])
         return out
 
 
@@ -184,13 +208,24 @@ def _worker_terms(theta: np.ndarray) -> np.ndarray:
 
 
 class Objective:
-    """``terms(theta[M, 4]) -> [M, P]`` evaluated in this process or split over a process pool."""
+    """The calibration objective at points of the unit box, in this process or split over a process pool.
+
+    ``terms(z[M, 4]) -> [M, P]``: the per-pair terms of the main criterion (the replay error for method de,
+    the one-step mean of r^2 / (v dt) for method mle). ``values(z, counts)``: the objective for pair
+    multiplicities ``counts`` (all ones: the fit; a bootstrap resample; zeros on a held-out fold), the
+    duration-weighted mean of the terms plus, for method de with ``nll_weight > 0``, ``nll_weight`` times the
+    one-step negative log-likelihood per step at the profiled sigma0 (``0.5 * ln(sigma0^2)`` up to a constant
+    that does not depend on the parameters).
+    """
 
     def __init__(self, terms: TrajectoryTerms | OneStepTerms, space: ParamSpace, workers: int,
-                 pairs: Sequence[Pair] | None = None) -> None:
+                 pairs: Sequence[Pair] | None = None, one_step: OneStepTerms | None = None,
+                 nll_weight: float = 0.0) -> None:
         self.terms_local = terms
         self.weights = terms.weights
         self.space = space
+        self.one_step = one_step if nll_weight > 0 else None
+        self.nll_weight = nll_weight
         self.n_evals = 0
         self._pool = None
         if workers > 1 and isinstance(terms, TrajectoryTerms) and pairs is not None:
@@ -213,9 +248,21 @@ class Objective:
         chunks = np.array_split(theta, self._workers)
         return np.concatenate(self._pool.map(_worker_terms, chunks), axis=0)
 
-    def total(self, z: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-        w = self.weights if weights is None else weights
-        return self.terms(z) @ w / w.sum()
+    def values(self, z: np.ndarray, counts: np.ndarray | None = None) -> np.ndarray:
+        """Objective at each row of ``z`` for pair multiplicities ``counts`` ((P,) or one row per point)."""
+        z = np.atleast_2d(z)
+        c = np.ones((z.shape[0], len(self.weights))) if counts is None else \
+            np.broadcast_to(np.asarray(counts, dtype=float), (z.shape[0], len(self.weights)))
+        w = c * self.weights
+        f = np.einsum("mp,mp->m", self.terms(z), w) / w.sum(axis=1)
+        if self.one_step is not None:
+            wo = c * self.one_step.weights
+            sig2 = np.einsum("mp,mp->m", self.one_step(self.space.theta(z)), wo) / np.maximum(wo.sum(axis=1), 1.0)
+            f = f + self.nll_weight * 0.5 * np.log(np.maximum(sig2, 1e-300))
+        return f
+
+    def total(self, z: np.ndarray) -> np.ndarray:
+        return self.values(z)
 
     def value_and_grad(self, z: np.ndarray, h: float = 1e-4) -> tuple[float, np.ndarray]:
         """Value and central-difference gradient from one batched evaluation of 2 * 4 + 1 points."""
@@ -286,20 +333,76 @@ def _weighted_quantile(x: np.ndarray, q: float, w: np.ndarray | None = None) -> 
     return float(x[order][np.searchsorted(cw, q * cw[-1])])
 
 
+def standardised_sq(theta: np.ndarray, samples: OneStepSamples, dt: float) -> np.ndarray:
+    """r^2 / (v dt) of every sample: sigma0^2 times a chi-square(1) draw if the model were right."""
+    r = residuals(theta, samples)
+    return r * r / (samples.v * dt)
+
+
+def sigma0_from(u2: np.ndarray, estimator: str, w: np.ndarray | None = None) -> float:
+    """sigma0 from standardised squared residuals: the MLE sqrt(mean u2), or (``coverage90``) the value that puts
+    90 % of them inside the model's 90 % interval."""
+    if estimator == "coverage90":
+        return _weighted_quantile(np.sqrt(u2), 0.90, w) / Z90
+    return float(math.sqrt(np.average(u2, weights=w)))
+
+
 def estimate_sigma0(theta: np.ndarray, samples: OneStepSamples, dt: float, estimator: str = "mle",
                     pair_weights: np.ndarray | None = None) -> float:
-    """sigma0 from the one-step residuals of the training samples (``pair_weights``: bootstrap counts).
+    """sigma0 from the in-sample one-step residuals of the training samples (``pair_weights``: bootstrap counts).
 
     ``mle``: the Gaussian maximum-likelihood estimate sqrt(mean(r^2 / (v dt))).
     ``coverage90``: the value that puts 90 % of the standardised residuals inside the model's 90 % interval,
     a quantile estimator that is robust to the heavy tails of real residuals.
+    (``crossfit``, the default of :func:`calibrate`, is :func:`crossfit_sigma0`.)
     """
-    r = residuals(theta, samples)
-    u2 = r * r / (samples.v * dt)
     w = None if pair_weights is None else pair_weights[samples.pair_index]
-    if estimator == "mle":
-        return float(math.sqrt(np.average(u2, weights=w)))
-    return _weighted_quantile(np.sqrt(u2), 0.90, w) / Z90
+    return sigma0_from(standardised_sq(theta, samples, dt), estimator, w)
+
+
+def assign_folds(pairs: Sequence[Pair], folds: int, seed: int) -> np.ndarray:
+    """Fold (0..K-1) of every pair: each source file's pairs are shuffled (seeded by ``seed`` and the file name)
+    and dealt round-robin, so every fold gets its share of every file. ``K`` is capped at the number of pairs."""
+    k = max(1, min(folds, len(pairs)))
+    fold = np.zeros(len(pairs), dtype=int)
+    offset = 0
+    by_source: OrderedDict[str, list[int]] = OrderedDict()
+    for i, p in enumerate(pairs):
+        by_source.setdefault(p.source, []).append(i)
+    for source, idx in by_source.items():
+        rng = np.random.default_rng([seed, zlib.crc32(Path(source).name.encode()), 7])
+        for j, i in enumerate(rng.permutation(idx)):
+            fold[i] = (offset + j) % k
+        offset += len(idx)  # the next file starts where this one stopped: folds stay balanced in size
+    return fold
+
+
+def crossfit_sigma0(objective: Objective, z_full: np.ndarray, train: Sequence[Pair], samples: OneStepSamples,
+                    dt: float, folds: int, seed: int, bar: Any = None) -> dict[str, Any]:
+    """sigma0 by maximum likelihood of cross-fitted (out-of-fold) one-step residuals.
+
+    The training pairs are dealt into ``folds`` folds (:func:`assign_folds`); for each fold the deterministic
+    part is refitted without it (batched damped Newton from the full-sample optimum, all folds at once), and
+    the residuals of the fold's pairs are taken under that refit. sigma0^2 is the mean of r^2 / (v dt) over
+    all these out-of-fold residuals: the spread the model shows on drivers it was not fitted to, which is what
+    a controller meets. In-sample residuals are smaller, because the replay fit has partly adapted the curve
+    to each training driver's preferred gaps.
+    """
+    fold = assign_folds(train, folds, seed)
+    k = int(fold.max()) + 1
+    counts = np.ones((k, len(train)))
+    counts[fold[None, :] == np.arange(k)[:, None]] = 0.0
+    z_fold, _ = batched_newton(objective, counts, z_full, iters=10, bar=bar)
+    theta_fold = objective.space.theta(z_fold)
+    sample_fold = fold[samples.pair_index]
+    u2 = np.empty(samples.v.size)
+    for f in range(k):
+        m = sample_fold == f
+        sub = OneStepSamples(samples.v[m], samples.gap[m], samples.a_next[m], samples.pair_index[m],
+                             samples.n_pairs, samples.n_total)
+        u2[m] = standardised_sq(theta_fold[f], sub, dt)
+    return {"sigma0": sigma0_from(u2, "mle"), "u2": u2, "folds": k, "fold_of_pair": fold,
+            "theta_folds": theta_fold}
 
 
 # --- bootstrap ------------------------------------------------------------------------------------------
@@ -311,9 +414,11 @@ def _stencil(h: float) -> np.ndarray:
     return h * np.vstack([np.zeros((1, 4)), eye, -eye, np.array(off)])
 
 
-def batched_newton(objective: Objective, weights: np.ndarray, z0: np.ndarray, iters: int = 10,
+def batched_newton(objective: Objective, counts: np.ndarray, z0: np.ndarray, iters: int = 10,
                    h: float = 2e-3, bar: Any = None) -> tuple[np.ndarray, np.ndarray]:
     """Minimise ``B`` re-weighted objectives at once from ``z0`` (damped Newton, finite differences).
+
+    ``counts[b]`` are the pair multiplicities of replicate ``b`` (see :meth:`Objective.values`).
 
     Every iteration evaluates a 15-point stencil (value, gradient, full Hessian) around each replicate's point
     and four damped Newton steps, all replicates in one batched call; a replicate stops when no damping
@@ -321,22 +426,21 @@ def batched_newton(objective: Objective, weights: np.ndarray, z0: np.ndarray, it
     a descent direction. Near a bound the stencil is shifted ``h`` inside the box (the derivatives are taken
     there) while the point itself, and every step, may reach the bound. Returns (z, value).
     """
-    n_rep = weights.shape[0]
+    n_rep = counts.shape[0]
     z = np.tile(np.clip(z0, 0.0, 1.0), (n_rep, 1))
     fval = np.full(n_rep, np.inf)
     active = np.ones(n_rep, dtype=bool)
     offsets = _stencil(h)
     pairs_ij = [(i, j) for i in range(4) for j in range(i + 1, 4)]
     damping = np.array([0.0, 0.1, 1.0, 10.0])
-    wsum = weights.sum(axis=1)
     for _ in range(iters):
         idx = np.flatnonzero(active)
         if idx.size == 0:
             break
         centre = np.clip(z[idx], h, 1 - h)
         pts = np.concatenate([centre[:, None, :] + offsets[None], z[idx][:, None, :]], axis=1)
-        terms = objective.terms(pts.reshape(-1, 4)).reshape(idx.size, len(offsets) + 1, -1)
-        f = np.einsum("bsp,bp->bs", terms, weights[idx]) / wsum[idx, None]
+        n_pts = pts.shape[1]
+        f = objective.values(pts.reshape(-1, 4), np.repeat(counts[idx], n_pts, axis=0)).reshape(idx.size, n_pts)
         f0, fp, fm, fij, fcur = f[:, 0], f[:, 1:5], f[:, 5:9], f[:, 9:15], f[:, 15]
         fval[idx] = fcur
         grad = (fp - fm) / (2 * h)
@@ -354,9 +458,8 @@ def batched_newton(objective: Objective, weights: np.ndarray, z0: np.ndarray, it
             coef = np.einsum("bij,bi->bj", vec, grad) / (lam + mu * scale)  # (Q^T g) / (lambda + mu)
             cands.append(np.clip(z[idx] - np.einsum("bij,bj->bi", vec, coef), 0.0, 1.0))
         cand = np.stack(cands, axis=1)  # (b, 4 damping, 4)
-        fc = np.einsum("bsp,bp->bs",
-                       objective.terms(cand.reshape(-1, 4)).reshape(idx.size, len(damping), -1),
-                       weights[idx]) / wsum[idx, None]
+        fc = objective.values(cand.reshape(-1, 4),
+                              np.repeat(counts[idx], len(damping), axis=0)).reshape(idx.size, len(damping))
         best = np.argmin(fc, axis=1)
         fbest = fc[np.arange(idx.size), best]
         improved = fbest < fcur - 1e-10 * np.maximum(np.abs(fcur), 1.0)
@@ -455,60 +558,191 @@ class CalibrationResult:
     train: list[Pair]
     validation_pairs: list[Pair]
     bootstrap_samples: np.ndarray  # (B, 5): v0, beta, s_c, alpha, sigma0
+    # cross-validation: the model that did not see each validation pair (else every pair maps to ``driver``)
+    held_out_models: dict[int, DriverModel] = field(default_factory=dict)
+
+    def model_for(self, pair: Pair) -> DriverModel:
+        return self.held_out_models.get(pair.pair_id, self.driver)
 
     def to_json(self) -> dict[str, Any]:
-        d = self.driver
         return {
-            "driver": {"v0": d.v0, "beta": d.beta, "s_c": d.s_c, "alpha": d.alpha, "sigma0": d.sigma0},
+            "driver": asdict_driver(self.driver),
             "ci95": self.ci95,
             "fit": self.fit,
             "validation": self.validation,
         }
 
 
-def calibrate(pairs: Sequence[Pair], settings: CalibrationSettings,
-              data_paths: Sequence[str | Path] = ()) -> CalibrationResult:
-    """Fit, bootstrap and validate the driver model on ``pairs`` (see the module docstring)."""
-    t_start = time.perf_counter()
-    if len(pairs) < 1:
-        raise ConfigError("--data", "no pairs to calibrate on")
-    dt = pairs[0].dt
-    train, val = split_pairs(pairs, settings.holdout, settings.seed)
+@dataclass
+class _Fit:
+    model: DriverModel
+    det: dict[str, Any]
+    sigma0_info: dict[str, Any]
+    boot: np.ndarray
+    objective_text: str
+    seconds: float
+
+
+def _objective_text(settings: CalibrationSettings) -> str:
+    if settings.method == "mle":
+        return "one-step profiled likelihood: mean over training samples of r^2 / (v dt) (= sigma0^2)"
+    text = ("duration-weighted mean over training pairs of RMSE(gap)/mean(gap) + "
+            f"{settings.speed_weight:g} * RMSE(v)/mean(v) of the replayed follower "
+            f"(+ {COLLISION_WEIGHT:g} * mean overlap/mean(gap) if the simulated gap < 0)")
+    if settings.nll_weight > 0:
+        text += (f" + {settings.nll_weight:g} * one-step NLL per step at the profiled sigma0 "
+                 "(= 0.5 ln(mean r^2/(v dt)) + const)")
+    return text
+
+
+def _fit(train: Sequence[Pair], settings: CalibrationSettings) -> _Fit:
+    """Deterministic part, sigma0 and (``settings.bootstrap``) the pairs bootstrap, on ``train``."""
+    t0 = time.perf_counter()
+    dt = train[0].dt
     space = ParamSpace(settings.bounds)
     samples = one_step_samples(train, settings.smooth_s, settings.v_min)
     if samples.v.size < 10:
         raise ConfigError("--v-min", f"only {samples.v.size} training samples at v >= {settings.v_min} m/s")
+    one_step = OneStepTerms(samples, dt)
     if settings.method == "de":
-        terms: TrajectoryTerms | OneStepTerms = TrajectoryTerms(train, settings.speed_weight)
-        objective_text = ("duration-weighted mean over training pairs of RMSE(gap)/mean(gap) + "
-                          f"{settings.speed_weight:g} * RMSE(v)/mean(v) of the replayed follower "
-                          f"(+ {COLLISION_WEIGHT:g} * mean overlap/mean(gap) if the simulated gap < 0)")
+        objective = Objective(TrajectoryTerms(train, settings.speed_weight), space, settings.workers, train,
+                              one_step=one_step, nll_weight=settings.nll_weight)
     else:
-        terms = OneStepTerms(samples, dt)
-        objective_text = "one-step profiled likelihood: mean over training samples of r^2 / (v dt) (= sigma0^2)"
-    objective = Objective(terms, space, settings.workers, train)
+        objective = Objective(one_step, space, settings.workers, train)
+    estimator = settings.sigma0_estimator
+    if estimator == "crossfit" and len(train) < 2:
+        estimator = "mle"  # nothing to cross-fit with a single training pair
     try:
         det = fit_deterministic(objective, settings)
         theta = space.theta(det["z"])
-        sigma0 = estimate_sigma0(theta, samples, dt, settings.sigma0_estimator)
-        t_fit = time.perf_counter() - t_start
+        info: dict[str, Any] = {"estimator": estimator}
+        if estimator == "crossfit":
+            bar = _bar(10, f"cross-fitted sigma0 ({min(settings.inner_folds, len(train))} folds, batched refits)",
+                       settings.progress)
+            cf = crossfit_sigma0(objective, det["z"], train, samples, dt, settings.inner_folds, settings.seed, bar)
+            bar.close()
+            sigma0, u2 = cf["sigma0"], cf["u2"]
+            info.update(folds=cf["folds"], in_sample=estimate_sigma0(theta, samples, dt, "mle"),
+                        fold_beta=[float(b) for b in cf["theta_folds"][:, 1]])
+        else:
+            sigma0 = estimate_sigma0(theta, samples, dt, estimator)
+            u2 = standardised_sq(theta, samples, dt)
         boot = np.empty((0, 5))
-        n_boot_refits = 0
         if settings.bootstrap > 0 and len(train) >= 2:
             rng = np.random.default_rng(settings.seed + 1)
             sources = {s: i for i, s in enumerate(dict.fromkeys(p.source for p in train))}
             counts = _bootstrap_counts([sources[p.source] for p in train], settings.bootstrap, rng)
             bar = _bar(10, f"bootstrap ({settings.bootstrap} resamples, batched refits)", settings.progress)
-            zb, _ = batched_newton(objective, counts * objective.weights[None, :], det["z"], iters=10, bar=bar)
+            zb, _ = batched_newton(objective, counts, det["z"], iters=10, bar=bar)
             bar.close()
             theta_b = space.theta(zb)
-            sig_b = np.array([estimate_sigma0(tb, samples, dt, settings.sigma0_estimator, c)
-                              for tb, c in zip(theta_b, counts)])
+            if estimator == "crossfit":
+                # resampling pairs of the out-of-fold residuals (their refits are not repeated per replicate)
+                sig_b = np.array([sigma0_from(u2, "mle", c[samples.pair_index]) for c in counts])
+            else:
+                sig_b = np.array([estimate_sigma0(tb, samples, dt, estimator, c) for tb, c in zip(theta_b, counts)])
             boot = np.column_stack([theta_b, sig_b])
-            n_boot_refits = len(boot)
     finally:
         objective.close()
-    model = driver_model(theta, sigma0)
+    return _Fit(driver_model(theta, sigma0), det, info, boot, _objective_text(settings), time.perf_counter() - t0)
+
+
+def _pool(stats: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Pool :func:`evaluate_model` results of disjoint pair sets into the statistics of their union."""
+    steps = sum(s["steps"] for s in stats)
+    n_lik = sum(s["likelihood_samples"] for s in stats)
+    n_all = sum(s["likelihood_samples"] / max(1.0 - s["excluded_low_speed"], 1e-12) for s in stats)
+    per_pair = np.concatenate([s["_per_pair_gap_rmse"] for s in stats])
+
+    def by_steps(key: str) -> float:
+        return float(math.sqrt(sum(s[key] ** 2 * s["steps"] for s in stats) / steps))
+
+    def by_samples(key: str) -> float:
+        return float(sum(s[key] * s["likelihood_samples"] for s in stats) / max(n_lik, 1))
+
+    return {
+        "gap_rmse": by_steps("gap_rmse"), "speed_rmse": by_steps("speed_rmse"),
+        "gap_rmse_pair_median": float(np.median(per_pair)),
+        "nll_per_step": by_samples("nll_per_step"), "coverage50": by_samples("coverage50"),
+        "coverage90": by_samples("coverage90"), "pairs": sum(s["pairs"] for s in stats), "steps": int(steps),
+        "likelihood_samples": int(n_lik), "excluded_low_speed": float(1.0 - n_lik / max(n_all, 1.0)),
+        "pairs_with_collision": sum(s["pairs_with_collision"] for s in stats), "_per_pair_gap_rmse": per_pair,
+    }
+
+
+def _comparison(fitted: Sequence[dict[str, Any]], paper: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    f, p = _pool(fitted), _pool(paper)
+    better = int((f.pop("_per_pair_gap_rmse") < p.pop("_per_pair_gap_rmse")).sum())
+    return {"fitted": f, "paper": p, "pairs_fitted_better_gap": better}
+
+
+def cross_validate(pairs: Sequence[Pair], settings: CalibrationSettings
+                   ) -> tuple[dict[str, Any], dict[int, DriverModel]]:
+    """K-fold cross-validation over pairs (stratified by file): every pair is validated once, by the model
+    fitted (deterministic part, sigma0) on the other folds; the statistics are pooled over all pairs.
+
+    Returns the validation report (same keys as a holdout validation, plus ``scheme`` and ``per_fold``) and
+    the held-out model of every pair.
+    """
+    fold = assign_folds(pairs, settings.folds, settings.seed)
+    k = int(fold.max()) + 1
+    inner = replace(settings, folds=0, holdout=0.0, bootstrap=0, progress=False)
+    paper = DriverModel()
+    per_source: OrderedDict[str, tuple[list[dict[str, Any]], list[dict[str, Any]]]] = OrderedDict()
+    for p in pairs:
+        per_source.setdefault(p.source, ([], []))
+    per_fold, models = [], {}
+    bar = _bar(k, f"cross-validation ({k} folds, full refits)", settings.progress)
+    for f in range(k):
+        train = [p for p, g in zip(pairs, fold) if g != f]
+        val = [p for p, g in zip(pairs, fold) if g == f]
+        res = _fit(train, inner)
+        record: dict[str, Any] = {"validation": [p.pair_id for p in val], "driver": asdict_driver(res.model),
+                                  "seconds": round(res.seconds, 1)}
+        for src in dict.fromkeys(p.source for p in val):
+            sub = [p for p in val if p.source == src]
+            batch = TrajectoryBatch(sub)
+            sf = evaluate_model(res.model, sub, settings.smooth_s, settings.v_min, batch)
+            sp = evaluate_model(paper, sub, settings.smooth_s, settings.v_min, batch)
+            per_source[src][0].append(sf)
+            per_source[src][1].append(sp)
+            record.setdefault("coverage90", {})[Path(src).name] = sf["coverage90"]
+        per_fold.append(record)
+        models.update({p.pair_id: res.model for p in val})
+        bar.update(1)
+    bar.close()
+    fitted_all = [s for fs, _ in per_source.values() for s in fs]
+    paper_all = [s for _, ps in per_source.values() for s in ps]
+    out: dict[str, Any] = {"scheme": f"{k}-fold cross-validation by pair, stratified by file, seed {settings.seed}",
+                           "pairs": [p.pair_id for p in pairs], **_comparison(fitted_all, paper_all),
+                           "per_fold": per_fold}
+    if len(per_source) > 1:
+        out["by_source"] = {Path(src).name: _comparison(fs, ps) for src, (fs, ps) in per_source.items()}
+    return out, models
+
+
+def asdict_driver(d: DriverModel) -> dict[str, float]:
+    return {"v0": d.v0, "beta": d.beta, "s_c": d.s_c, "alpha": d.alpha, "sigma0": d.sigma0}
+
+
+def calibrate(pairs: Sequence[Pair], settings: CalibrationSettings,
+              data_paths: Sequence[str | Path] = ()) -> CalibrationResult:
+    """Fit, bootstrap and validate the driver model on ``pairs`` (see the module docstring).
+
+    With ``settings.folds > 0`` the parameters are fitted on all pairs and validated by K-fold
+    cross-validation (:func:`cross_validate`); otherwise one seeded holdout per file (:func:`split_pairs`).
+    """
+    t_start = time.perf_counter()
+    if len(pairs) < 1:
+        raise ConfigError("--data", "no pairs to calibrate on")
+    dt = pairs[0].dt
+    if settings.folds > 0:
+        train, val = list(pairs), []
+    else:
+        train, val = split_pairs(pairs, settings.holdout, settings.seed)
+    res = _fit(train, settings)
+    model, det, boot = res.model, res.det, res.boot
+    t_fit = time.perf_counter() - t_start
     names = PARAM_NAMES + ("sigma0",)
     ci95 = {n: [float(np.percentile(boot[:, i], 2.5)), float(np.percentile(boot[:, i], 97.5))]
             for i, n in enumerate(names)} if len(boot) else {}
@@ -516,9 +750,14 @@ def calibrate(pairs: Sequence[Pair], settings: CalibrationSettings,
     train_stats = evaluate_model(model, train, settings.smooth_s, settings.v_min)
     train_stats.pop("_per_pair_gap_rmse")
     validation = None
-    if val:
-        validation = {"pairs": [p.pair_id for p in val], **compare_on(val, model, DriverModel(), settings.smooth_s,
-                                                                         settings.v_min)}
+    held_out: dict[int, DriverModel] = {}
+    if settings.folds > 0 and len(pairs) >= 2:
+        validation, held_out = cross_validate(pairs, settings)
+        val = list(pairs)
+    elif val:
+        validation = {"scheme": f"holdout {settings.holdout:g} of the pairs of each file, seed {settings.seed}",
+                      "pairs": [p.pair_id for p in val],
+                      **compare_on(val, model, DriverModel(), settings.smooth_s, settings.v_min)}
         if len({p.source for p in val}) > 1:
             validation["by_source"] = {
                 Path(src).name: compare_on([p for p in val if p.source == src], model, DriverModel(),
@@ -532,18 +771,21 @@ def calibrate(pairs: Sequence[Pair], settings: CalibrationSettings,
         "sources": dict(sources_count),
         "pairs": {"train": [p.pair_id for p in train], "validation": [p.pair_id for p in val]},
         "method": settings.method,
-        "objective": {"definition": objective_text, "value": det["objective"]},
-        "sigma0_estimator": settings.sigma0_estimator,
+        "objective": {"definition": res.objective_text, "value": det["objective"],
+                      "nll_weight": settings.nll_weight if settings.method == "de" else None},
+        "sigma0_estimator": res.sigma0_info["estimator"],
+        "sigma0": res.sigma0_info,
         "dt": round(dt, 9),
         "smoothing": {"filter": "Savitzky-Golay, quadratic, centred", "window_s": settings.smooth_s,
                       "applies_to": "follower speed behind the one-step accelerations a(k+1) = dv~/dt"},
         "v_min_likelihood": settings.v_min,
-        "holdout": settings.holdout,
+        "holdout": settings.holdout if settings.folds == 0 else 0.0,
+        "folds": settings.folds,
         "seed": settings.seed,
         "bounds": {n: list(settings.bounds[n]) for n in PARAM_NAMES},
         "at_bound": at_bound,
         "optimizer": {"de": det["de"], "polish": det["polish"]},
-        "bootstrap": {"resamples": n_boot_refits, "stratified_by": "source file",
+        "bootstrap": {"resamples": len(boot), "stratified_by": "source file",
                       "refit": "damped Newton from the full-sample optimum, batched finite differences",
                       "std": {n: float(boot[:, i].std(ddof=1)) for i, n in enumerate(names)} if len(boot) > 1
                       else {}},
@@ -551,4 +793,4 @@ def calibrate(pairs: Sequence[Pair], settings: CalibrationSettings,
         "workers": settings.workers,
         "runtime_s": {"fit": round(t_fit, 1), "total": round(time.perf_counter() - t_start, 1)},
     }
-    return CalibrationResult(model, ci95, fit, validation, train, val, boot)
+    return CalibrationResult(model, ci95, fit, validation, train, val, boot, held_out)

@@ -17,8 +17,10 @@ from scipy.optimize import minimize_scalar
 
 from hil_sim.calib_data import Pair, load_pairs, one_step_samples, parse_pair_ids
 from hil_sim.calib_sim import TrajectoryBatch
-from hil_sim.calibration import (CalibrationSettings, Objective, ParamSpace, TrajectoryTerms, batched_newton,
-                                 calibrate, estimate_sigma0, split_pairs)
+from hil_sim.calib_data import OneStepSamples
+from hil_sim.calibration import (Z90, CalibrationSettings, Objective, OneStepTerms, ParamSpace, TrajectoryTerms,
+                                 _pool, assign_folds, batched_newton, calibrate, crossfit_sigma0, estimate_sigma0,
+                                 evaluate_model, residuals, split_pairs)
 from sdhl_runtime.cli import main
 from sdhl_runtime.config import DriverModel, load_driver_params
 from sdhl_runtime.driver_model import mean_acceleration, one_step_loglik, optimal_velocity
@@ -126,6 +128,142 @@ def test_sigma0_closed_form_is_the_likelihood_maximum(synthetic_csv: Path) -> No
     assert cov == pytest.approx(TRUE.sigma0, rel=0.08)  # Gaussian residuals: both estimators agree
 
 
+def test_one_step_terms_match_a_direct_computation_including_an_empty_pair() -> None:
+    rng = np.random.default_rng(4)
+    n = 50
+    v, gap, a = rng.uniform(2, 15, n), rng.uniform(3, 40, n), rng.normal(0, 1, n)
+    index = np.repeat([0, 2, 3], [20, 25, 5])  # pair 1 has no sample (all below v_min, say)
+    samples = OneStepSamples(v, gap, a, index, 4, n)
+    theta = np.array([[20.0, 1.0, 6.0, 2.0], [15.0, 0.3, 9.0, 1.0], [30.0, 2.0, 20.0, 0.5]] * 4)  # 12 rows: 2 chunks
+    got = OneStepTerms(samples, DT)(theta)
+    for i, th in enumerate(theta):
+        u2 = residuals(th, samples) ** 2 / (v * DT)
+        for pair in (0, 2, 3):
+            assert got[i, pair] == pytest.approx(u2[index == pair].mean(), rel=1e-12)
+        assert got[i, 1] == 0.0
+        # the sample-weighted mean over pairs is the in-sample MLE of sigma0^2
+        w = OneStepTerms(samples, DT).weights
+        assert got[i] @ w / w.sum() == pytest.approx(estimate_sigma0(th, samples, DT, "mle") ** 2, rel=1e-12)
+
+
+def test_objective_adds_the_profiled_nll_and_zero_counts_drop_pairs(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv])
+    space = ParamSpace(CalibrationSettings().bounds)
+    z = space.z(np.array([[19.0, 0.8, 6.5, 1.8], [22.0, 1.3, 5.0, 2.2]]))
+
+    def objective(ps: list[Pair], weight: float) -> Objective:
+        return Objective(TrajectoryTerms(ps, 1.0), space, 1, ps, one_step=OneStepTerms(one_step_samples(ps, 0.0, 1.0),
+                                                                                         DT), nll_weight=weight)
+
+    full = objective(pairs, 0.05)
+    plain = objective(pairs, 0.0).values(z)
+    samples = one_step_samples(pairs, 0.0, 1.0)
+    for row, th in zip(range(2), space.theta(z)):
+        sigma2 = estimate_sigma0(th, samples, DT, "mle") ** 2
+        assert full.values(z)[row] == pytest.approx(plain[row] + 0.05 * 0.5 * math.log(sigma2), rel=1e-12)
+    # pair multiplicities 0 on some pairs: the objective of the remaining pairs alone
+    keep = np.array([1, 0, 1, 1, 0, 1, 1, 1], dtype=float)
+    subset = [p for p, k in zip(pairs, keep) if k]
+    np.testing.assert_allclose(full.values(z, keep), objective(subset, 0.05).values(z), rtol=1e-12)
+
+
+def _heterogeneous_pairs(n: int, seed: int) -> list[dict[str, np.ndarray]]:
+    """Drivers that differ in their preferred gaps (s_c from 4 to 9 m), as real drivers do."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        model = DriverModel(v0=TRUE.v0, beta=TRUE.beta, s_c=float(rng.uniform(4.0, 9.0)), alpha=TRUE.alpha,
+                            sigma0=TRUE.sigma0)
+        out.append(synthetic_pair(200 + i, model, rng, seconds=100.0, v_mean=float(rng.uniform(6.0, 14.0))))
+    return out
+
+
+def test_crossfit_sigma0_sees_driver_differences_that_in_sample_residuals_hide(tmp_path: Path,
+                                                                                 synthetic_csv: Path) -> None:
+    settings = CalibrationSettings(workers=1, popsize=8, maxiter=40, smooth_s=0.0, progress=False)
+    space = ParamSpace(settings.bounds)
+
+    def crossfit(pairs: list[Pair]) -> tuple[float, float, dict]:
+        samples = one_step_samples(pairs, 0.0, 1.0)
+        obj = Objective(TrajectoryTerms(pairs, 1.0), space, 1, pairs, OneStepTerms(samples, DT), 0.01)
+        z = space.z(np.array([TRUE.v0, TRUE.beta, TRUE.s_c, TRUE.alpha]))  # at (near) the optimum
+        cf = crossfit_sigma0(obj, z, pairs, samples, DT, 4, 0)
+        return cf["sigma0"], estimate_sigma0(space.theta(z), samples, DT, "mle"), cf
+
+    # one driver type: out-of-fold and in-sample residuals agree, both near the true sigma0
+    same = load_pairs([synthetic_csv])
+    oof, ins, cf = crossfit(same)
+    assert oof == pytest.approx(ins, rel=0.05) and oof == pytest.approx(TRUE.sigma0, rel=0.1)
+    assert cf["folds"] == 4 and sorted(np.bincount(cf["fold_of_pair"])) == [2, 2, 2, 2]
+    # drivers with different gaps: each fold's refit moves away from its held-out drivers, so the
+    # out-of-fold spread is larger, and a held-out driver's intervals are the better calibrated
+    mixed = load_pairs([write_csv(tmp_path / "mixed.csv", _heterogeneous_pairs(12, 5))])
+    res = calibrate(mixed[:8], settings)
+    assert res.fit["sigma0"]["estimator"] == "crossfit"
+    assert res.driver.sigma0 > 1.05 * res.fit["sigma0"]["in_sample"]
+    new = one_step_samples(mixed[8:], 0.0, 1.0)
+    th = np.array([res.driver.v0, res.driver.beta, res.driver.s_c, res.driver.alpha])
+    u = np.abs(residuals(th, new)) / np.sqrt(new.v * DT)
+    cover = {name: float(np.mean(u <= Z90 * s)) for name, s in
+             (("crossfit", res.driver.sigma0), ("in_sample", res.fit["sigma0"]["in_sample"]))}
+    assert abs(cover["crossfit"] - 0.9) < abs(cover["in_sample"] - 0.9), cover
+
+
+def test_folds_are_stratified_balanced_and_seeded(synthetic_csv: Path, tmp_path: Path) -> None:
+    a = load_pairs([synthetic_csv])
+    b = load_pairs([write_csv(tmp_path / "other.csv", _heterogeneous_pairs(5, 1))])
+    fold = assign_folds(a + b, 4, 0)
+    assert sorted(np.bincount(fold)) == [3, 3, 3, 4]
+    assert sorted(np.bincount(fold[:8])) == [2, 2, 2, 2]  # each file dealt over all folds
+    assert np.array_equal(fold, assign_folds(a + b, 4, 0))
+    assert not np.array_equal(fold, assign_folds(a + b, 4, 1))
+    assert assign_folds(a[:3], 5, 0).max() == 2  # never more folds than pairs
+
+
+def test_pooled_statistics_equal_those_of_the_union(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv])
+    model = DriverModel(v0=19.0, beta=0.9, s_c=6.3, alpha=1.9, sigma0=0.3)
+    whole = evaluate_model(model, pairs, 0.5, 1.0)
+    pooled = _pool([evaluate_model(model, pairs[:3], 0.5, 1.0), evaluate_model(model, pairs[3:], 0.5, 1.0)])
+    for key, value in whole.items():
+        if key == "_per_pair_gap_rmse":
+            np.testing.assert_allclose(pooled[key], value, rtol=1e-12)
+        else:
+            assert pooled[key] == pytest.approx(value, rel=1e-9), key
+
+
+def test_cross_validation_validates_each_pair_once_with_a_model_that_did_not_see_it(synthetic_csv: Path) -> None:
+    pairs = load_pairs([synthetic_csv])
+    settings = CalibrationSettings(folds=4, bootstrap=0, workers=1, popsize=8, maxiter=30, smooth_s=0.0,
+                                   progress=False)
+    res = calibrate(pairs, settings)
+    val = res.validation
+    assert val is not None and val["scheme"].startswith("4-fold cross-validation")
+    assert res.fit["pairs"]["train"] == [p.pair_id for p in pairs]  # the output is fitted on all pairs
+    held = [i for f in val["per_fold"] for i in f["validation"]]
+    assert sorted(held) == sorted(p.pair_id for p in pairs)
+    for f in val["per_fold"]:
+        for i in f["validation"]:
+            d = res.held_out_models[i]
+            assert [d.v0, d.beta, d.s_c, d.alpha, d.sigma0] == [f["driver"][k] for k in
+                                                                ("v0", "beta", "s_c", "alpha", "sigma0")]
+    # an independent pooled figure: every pair replayed by its own held-out model
+    sq, steps, inside, n = 0.0, 0, 0, 0
+    for p in pairs:
+        m = res.held_out_models[p.pair_id]
+        v_sim, gap_sim = _replay_reference(p, m)
+        sq += float(((gap_sim - p.gap)[1:] ** 2).sum())
+        steps += p.n - 1
+        s = one_step_samples([p], 0.0, 1.0)
+        z = np.abs(s.a_next - mean_acceleration(m, s.v, s.gap)) / (m.sigma0 * np.sqrt(s.v * DT))
+        inside += int((z <= Z90).sum())
+        n += z.size
+    assert val["fitted"]["gap_rmse"] == pytest.approx(math.sqrt(sq / steps), rel=1e-6)
+    assert val["fitted"]["coverage90"] == pytest.approx(inside / n, abs=1e-12)
+    assert 0.85 <= val["fitted"]["coverage90"] <= 0.95
+    assert val["fitted"]["gap_rmse"] < val["paper"]["gap_rmse"]
+
+
 # --- the batched replay -----------------------------------------------------------------------------------
 
 
@@ -185,6 +323,9 @@ class _QuadraticTerms:
     def terms(self, z: np.ndarray) -> np.ndarray:
         d = z[:, None, :] - self.centres[None, :, :]
         return np.einsum("mpi,ij,mpj->mp", d, self.a, d)
+
+    def values(self, z: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        return np.einsum("mp,mp->m", self.terms(z), counts) / counts.sum(axis=1)
 
 
 def test_batched_newton_refits_every_replicate_including_at_bounds() -> None:
@@ -291,6 +432,9 @@ def test_missing_file_and_bad_options_exit_2(tmp_path: Path, capsys: pytest.Capt
                                              synthetic_csv: Path) -> None:
     assert "not found" in _cli_error(capsys, ["--data", str(tmp_path / "nope.csv")])
     assert "--holdout" in _cli_error(capsys, ["--data", str(synthetic_csv), "--holdout", "1.5"])
+    assert "--folds" in _cli_error(capsys, ["--data", str(synthetic_csv), "--folds", "1"])
+    assert "--inner-folds" in _cli_error(capsys, ["--data", str(synthetic_csv), "--inner-folds", "1"])
+    assert "--nll-weight" in _cli_error(capsys, ["--data", str(synthetic_csv), "--nll-weight", "nan"])
 
 
 # --- the CLI end to end ---------------------------------------------------------------------------------

@@ -23,8 +23,9 @@ def add_parser(subparsers: Any) -> None:
     p = subparsers.add_parser(
         "calibrate", help="fit the driver model (eq. 11-12) to real car-following pairs",
         description="Fit v0, beta, s_c, alpha by replaying each follower against its recorded leader "
-                    "(differential evolution + polish), then sigma0 by one-step maximum likelihood; "
-                    "validate on held-out pairs against the paper's Table 2.")
+                    "(differential evolution + polish; the one-step likelihood breaks the ties the replay leaves), "
+                    "then sigma0 by maximum likelihood of cross-fitted one-step residuals; validate on held-out "
+                    "pairs (one holdout or K-fold cross-validation) against the paper's Table 2.")
     p.add_argument("--data", nargs="+", required=True, metavar="CSV",
                    help="pair CSVs in the layout of shared/data (pair_id, t, v_leader, v_follower, gap)")
     p.add_argument("--pairs", default=None, metavar="IDS", help="pair ids to use, e.g. 2-4,6-8,46-165 (default: all)")
@@ -45,8 +46,18 @@ def add_parser(subparsers: Any) -> None:
                         "(default 1.0 s; 0 = raw forward differences)")
     p.add_argument("--v-min", type=float, default=1.0, metavar="M_S",
                    help="exclude samples below this speed from the likelihood (default 1.0 m/s)")
-    p.add_argument("--sigma0", choices=("mle", "coverage90"), default="mle", dest="sigma0_estimator",
-                   help="sigma0 estimator: Gaussian MLE (default) or the 90%%-coverage quantile estimator")
+    p.add_argument("--sigma0", choices=("crossfit", "mle", "coverage90"), default="crossfit",
+                   dest="sigma0_estimator",
+                   help="sigma0 estimator: MLE of cross-fitted (out-of-fold) residuals (default), MLE of the "
+                        "in-sample residuals, or the in-sample 90%%-coverage quantile estimator")
+    p.add_argument("--inner-folds", type=int, default=5, metavar="K",
+                   help="folds of the cross-fitted sigma0 (default 5)")
+    p.add_argument("--folds", type=int, default=0, metavar="K",
+                   help="validate by K-fold cross-validation over pairs and fit the output on all pairs "
+                        "(default 0: one --holdout split)")
+    p.add_argument("--nll-weight", type=float, default=0.01, metavar="W",
+                   help="weight of the one-step NLL per step added to the replay error (method de; default "
+                        "0.01; 0 = replay error only)")
     p.add_argument("--maxiter", type=int, default=150, help="DE generations at most (default 150)")
     p.add_argument("--popsize", type=int, default=15, help="DE population per parameter (default 15)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
@@ -62,7 +73,7 @@ def _summary_lines(out: dict[str, Any]) -> list[str]:
         lines.append(f"  {name:7s} {d[name]:10.4g}{band}")
     val = out["validation"]
     if val:
-        lines.append(f"validation on {len(val['pairs'])} pairs   fitted      paper")
+        lines.append(f"validation ({val['scheme']}) on {len(val['pairs'])} pairs   fitted      paper")
         for key in ("gap_rmse", "speed_rmse", "nll_per_step", "coverage50", "coverage90"):
             lines.append(f"  {key:14s} {val['fitted'][key]:10.4g} {val['paper'][key]:10.4g}")
     lines.append(f"runtime {out['fit']['runtime_s']['total']} s")
@@ -80,7 +91,8 @@ def run(args: argparse.Namespace) -> int:
     settings = CalibrationSettings(
         method=args.method, holdout=args.holdout, seed=args.seed, bootstrap=args.bootstrap,
         workers=args.workers, smooth_s=args.smooth, v_min=args.v_min, sigma0_estimator=args.sigma0_estimator,
-        maxiter=args.maxiter, popsize=args.popsize, progress=not args.no_progress)
+        inner_folds=args.inner_folds, folds=args.folds, nll_weight=args.nll_weight, maxiter=args.maxiter,
+        popsize=args.popsize, progress=not args.no_progress)
     out_dir = writable_dir(args.out.parent if str(args.out.parent) else Path("."), "--out")
     plot_dir = writable_dir(args.plot, "--plot") if args.plot is not None else None
     pairs = load_pairs(args.data, ids)
