@@ -9,10 +9,17 @@ Method ``de`` (default), in two stages:
    leader from its recorded initial state (:mod:`hil_sim.calib_sim`), and the duration-weighted mean over pairs
    of the mixed normalised RMSE ``RMSE(gap)/mean(gap) + RMSE(v)/mean(v)`` (plus a collision penalty) is
    minimised by differential evolution (seeded, vectorised over the population, the population split over
-   worker processes), then polished by L-BFGS-B with a batched central-difference gradient.
-2. ``sigma0`` in closed form: the maximum-likelihood estimate of the one-step residuals
-   ``r = a(k+1) - beta * (v_op(gap(k)) - v(k))`` under ``N(0, sigma0^2 v dt)``:
-   ``sigma0^2 = mean(r^2 / (v dt))`` over training samples with ``v >= v_min``.
+   worker processes), then polished by L-BFGS-B with a batched central-difference gradient. The replay error
+   hardly depends on beta once beta is large enough (the replayed follower then tracks ``v_op(gap)`` closely
+   whatever beta is), while the one-step spread ``sigma0`` grows in proportion to beta along that ridge. So the
+   objective adds ``nll_weight`` (default 0.01) times the one-step negative log-likelihood per step at the
+   profiled ``sigma0`` (``0.5 ln mean(r^2 / (v dt))`` up to a constant): along the ridge the likelihood
+   decides, elsewhere the replay error dominates.
+2. ``sigma0`` by maximum likelihood of the one-step residuals ``r = a(k+1) - beta * (v_op(gap(k)) - v(k))``
+   under ``N(0, sigma0^2 v dt)``: ``sigma0^2 = mean(r^2 / (v dt))`` over samples with ``v >= v_min``. By default
+   the residuals are cross-fitted (``crossfit``): each training pair's residuals are taken under the
+   deterministic part refitted without its fold, so ``sigma0`` is the spread on drivers the curve was not
+   fitted to. ``mle`` (in-sample residuals) and ``coverage90`` (a quantile estimator) are the alternatives.
 
 Method ``mle``: all five parameters by maximum likelihood of the one-step transitions (``sigma0`` profiled out,
 so the deterministic part minimises ``mean(r^2 / (v dt))``); kept for comparison, it is the "one-step
@@ -20,8 +27,10 @@ regression" that gives a near-zero beta.
 
 Uncertainty: a pairs bootstrap (stratified by source file), each replicate refitted from the full-sample
 optimum by a damped Newton method whose finite-difference stencils for all replicates run in one batched
-replay. Validation: the same replay and one-step statistics on held-out pairs, for the fit and for the paper's
-Table 2 parameters side by side.
+replay (the cross-fitting refits use the same machinery, with the held-out fold's pairs at weight 0).
+Validation: the same replay and one-step statistics on held-out pairs, for the fit and for the paper's
+Table 2 parameters side by side; either one seeded holdout per file, or (``folds > 0``) K-fold
+cross-validation over pairs, every pair validated once by a full refit on the other folds.
 """
 
 from __future__ import annotations
