@@ -10,7 +10,7 @@ from sdhl_runtime.config import DriverModel
 
 from .calib_data import Pair, one_step_samples
 from .calib_sim import TrajectoryBatch
-from .calibration import CalibrationResult, Z50, Z90, residuals
+from .calibration import CalibrationResult, Z50, Z90, residuals, theta_of
 
 MAX_PAIRS = 4
 
@@ -34,10 +34,6 @@ def _pick(pairs: list[Pair], k: int) -> list[Pair]:
     return out
 
 
-def _theta(model: DriverModel) -> list[float]:
-    return [model.v0, model.beta, model.s_c, model.alpha]
-
-
 def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
     import matplotlib
 
@@ -51,8 +47,8 @@ def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
     shown = _pick(list(pairs), MAX_PAIRS)
     paper = DriverModel()
     # each pair is replayed by the model that did not see it (cross-validation) or by the one fit
-    sim_fit = [TrajectoryBatch([p]).simulate(_theta(result.model_for(p)))[0] for p in shown]
-    sim_pap = TrajectoryBatch(shown).simulate(_theta(paper))
+    sim_fit = [TrajectoryBatch([p]).simulate(theta_of(result.model_for(p)))[0] for p in shown]
+    sim_pap = TrajectoryBatch(shown).simulate(theta_of(paper))
     written: list[Path] = []
 
     fig, axes = plt.subplots(2, len(shown), figsize=(4.8 * len(shown), 6.4), squeeze=False)
@@ -86,7 +82,7 @@ def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
         model = result.model_for(p)
         samples = one_step_samples([p], smooth, v_min)
         speeds.append(samples.v)
-        zs_all.append(residuals(np.array(_theta(model)), samples) / (model.sigma0 * np.sqrt(samples.v * dt)))
+        zs_all.append(residuals(theta_of(model), samples) / (model.sigma0 * np.sqrt(samples.v * dt)))
     z, v_all = np.concatenate(zs_all), np.concatenate(speeds)
     fig, (ax1, ax2, ax3) = plt.subplots(1, 3, figsize=(15, 4.4))
     lim = float(np.percentile(np.abs(z), 99.5))

@@ -145,7 +145,7 @@ def driver_model(theta: Sequence[float], sigma0: float) -> DriverModel:
     return DriverModel(v0=v0, beta=beta, s_c=s_c, alpha=alpha, sigma0=float(sigma0))
 
 
-def _theta_of(model: DriverModel) -> np.ndarray:
+def theta_of(model: DriverModel) -> np.ndarray:
     return np.array([model.v0, model.beta, model.s_c, model.alpha])
 
 
@@ -250,7 +250,9 @@ class Objective:
             self._pool = None
 
     def terms(self, z: np.ndarray) -> np.ndarray:
-        theta = self.space.theta(np.atleast_2d(z))
+        return self._terms(self.space.theta(np.atleast_2d(z)))
+
+    def _terms(self, theta: np.ndarray) -> np.ndarray:
         self.n_evals += theta.shape[0]
         if self._pool is None or theta.shape[0] < 2 * self._workers:
             return self.terms_local(theta)
@@ -262,23 +264,21 @@ class Objective:
         z = np.atleast_2d(z)
         c = np.ones((z.shape[0], len(self.weights))) if counts is None else \
             np.broadcast_to(np.asarray(counts, dtype=float), (z.shape[0], len(self.weights)))
+        theta = self.space.theta(z)
         w = c * self.weights
-        f = np.einsum("mp,mp->m", self.terms(z), w) / w.sum(axis=1)
+        f = np.einsum("mp,mp->m", self._terms(theta), w) / w.sum(axis=1)
         if self.one_step is not None:
             wo = c * self.one_step.weights
-            sig2 = np.einsum("mp,mp->m", self.one_step(self.space.theta(z)), wo) / np.maximum(wo.sum(axis=1), 1.0)
+            sig2 = np.einsum("mp,mp->m", self.one_step(theta), wo) / np.maximum(wo.sum(axis=1), 1.0)
             f = f + self.nll_weight * 0.5 * np.log(np.maximum(sig2, 1e-300))
         return f
-
-    def total(self, z: np.ndarray) -> np.ndarray:
-        return self.values(z)
 
     def value_and_grad(self, z: np.ndarray, h: float = 1e-4) -> tuple[float, np.ndarray]:
         """Value and central-difference gradient from one batched evaluation of 2 * 4 + 1 points."""
         z = np.clip(z, 0.0, 1.0)
         plus = np.minimum(z + h * np.eye(4), 1.0)
         minus = np.maximum(z - h * np.eye(4), 0.0)
-        f = self.total(np.vstack([z[None, :], plus, minus]))
+        f = self.values(np.vstack([z[None, :], plus, minus]))
         step = np.diag(plus) - np.diag(minus)
         return float(f[0]), (f[1:5] - f[5:9]) / step
 
@@ -309,7 +309,7 @@ def fit_deterministic(objective: Objective, settings: CalibrationSettings) -> di
 
     t0 = time.perf_counter()
     de = differential_evolution(
-        lambda zt: objective.total(zt.T), [(0.0, 1.0)] * 4, popsize=settings.popsize,
+        lambda zt: objective.values(zt.T), [(0.0, 1.0)] * 4, popsize=settings.popsize,
         maxiter=settings.maxiter, tol=settings.tol, polish=False, vectorized=True, updating="deferred",
         init="latinhypercube", callback=callback, **_de_kwargs(settings.seed))
     bar.close()
@@ -501,7 +501,7 @@ def evaluate_model(model: DriverModel, pairs: Sequence[Pair], smooth_s: float, v
     """Replay and one-step statistics of a driver model on pairs: what the validation table reports."""
     batch = batch or TrajectoryBatch(pairs)
     dt = pairs[0].dt
-    e = batch.errors(_theta_of(model)[None, :])
+    e = batch.errors(theta_of(model)[None, :])
     steps = e.steps.sum()
     samples = one_step_samples(pairs, smooth_s, v_min)
     loglik = one_step_loglik(model, samples.v, samples.gap, samples.a_next, dt)
@@ -527,11 +527,8 @@ def evaluate_model(model: DriverModel, pairs: Sequence[Pair], smooth_s: float, v
 def compare_on(pairs: Sequence[Pair], fitted: DriverModel, paper: DriverModel, smooth_s: float,
                v_min: float) -> dict[str, Any]:
     batch = TrajectoryBatch(pairs)
-    out = {"fitted": evaluate_model(fitted, pairs, smooth_s, v_min, batch),
-           "paper": evaluate_model(paper, pairs, smooth_s, v_min, batch)}
-    better = out["fitted"].pop("_per_pair_gap_rmse") < out["paper"].pop("_per_pair_gap_rmse")
-    out["pairs_fitted_better_gap"] = int(better.sum())
-    return out
+    return _comparison([evaluate_model(fitted, pairs, smooth_s, v_min, batch)],
+                       [evaluate_model(paper, pairs, smooth_s, v_min, batch)])
 
 
 # --- the pipeline ---------------------------------------------------------------------------------------
