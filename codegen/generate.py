@@ -6,12 +6,14 @@ A solver directory ``<out>/<controller>_n<nodes>/`` holds the generated sources,
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import shutil
 import subprocess
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from string import Template
 
@@ -114,20 +116,45 @@ def _gcc_version() -> str:
         return "unknown"
 
 
+# The generator's own sources: a change to any of them can change the emitted C.
+_GENERATOR_SOURCES = tuple(Path(__file__).with_name(n) for n in ("generate.py", "casadi_qp.py", "model.py"))
+
+
+@lru_cache(maxsize=1)
+def build_digest() -> str:
+    """sha256 of every build input that the spec hash (the configuration) does not cover: the C template, the
+    generator's sources, the compiler flags, the CasADi, gcc and generator versions. A library is reused only
+    when both this and the spec hash match, so an edited template or a new compiler is never silently skipped."""
+    from .casadi_qp import casadi_version
+
+    h = hashlib.sha256()
+    for path in (TEMPLATE, *_GENERATOR_SOURCES):
+        h.update(path.name.encode() + b"\0" + path.read_bytes() + b"\0")
+    for item in (" ".join(CFLAGS), casadi_version(), _gcc_version(), GENERATOR_VERSION):
+        h.update(item.encode() + b"\0")
+    return h.hexdigest()[:16]
+
+
+def _current(manifest_path: Path, config: SdhlConfig) -> bool:
+    """Whether the manifest at ``manifest_path`` is of a build of ``config`` from today's build inputs."""
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (OSError, ValueError):
+        return False  # missing or corrupt: rebuilt
+    return manifest.get("spec_hash") == spec_hash(config) and manifest.get("build_digest") == build_digest()
+
+
 def build(config: SdhlConfig, out: Path, force: bool = False) -> BuiltSolver:
-    """Generate and compile the solver for ``config`` under ``out``; reuse it when the spec hash matches."""
+    """Generate and compile the solver for ``config`` under ``out``; reuse it when the spec hash and the build
+    digest (every other build input) match."""
     from .casadi_qp import casadi_version
 
     directory = solver_dir(config, out)
     library = directory / f"lib{config.solver_name}.so"
     manifest_path = directory / "manifest.json"
     wanted = spec_hash(config)
-    if not force and library.exists() and manifest_path.exists():
-        try:
-            if json.loads(manifest_path.read_text()).get("spec_hash") == wanted:
-                return BuiltSolver(directory, library, manifest_path, reused=True)
-        except ValueError:
-            pass  # a corrupt manifest is rebuilt
+    if not force and library.exists() and _current(manifest_path, config):
+        return BuiltSolver(directory, library, manifest_path, reused=True)
     directory.mkdir(parents=True, exist_ok=True)
     sources = generate_sources(config)
     for name, text in sources.items():
@@ -138,6 +165,7 @@ def build(config: SdhlConfig, out: Path, force: bool = False) -> BuiltSolver:
     manifest = {
         "solver_name": config.solver_name,
         "spec_hash": wanted,
+        "build_digest": build_digest(),
         "generator_version": GENERATOR_VERSION,
         "casadi_version": casadi_version(),
         "compiler": _gcc_version(),
@@ -148,7 +176,9 @@ def build(config: SdhlConfig, out: Path, force: bool = False) -> BuiltSolver:
         "config": config.to_dict(),
         "created_unix": time.time(),
     }
-    manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
+    tmp_manifest = manifest_path.with_suffix(".json.tmp")
+    tmp_manifest.write_text(json.dumps(manifest, indent=2) + "\n")
+    tmp_manifest.replace(manifest_path)  # atomic, after the library: a reader never sees a half-written manifest
     return BuiltSolver(directory, library, manifest_path, reused=False)
 
 
@@ -160,14 +190,19 @@ def ensure_built(config: SdhlConfig, out: Path, allow_generate: bool = True, who
     from sdhl_runtime.solver import library_path
 
     lib = library_path(config, out)
-    try:
-        current = json.loads(lib.with_name("manifest.json").read_text()).get("spec_hash") if lib.exists() else None
-    except (OSError, ValueError):
-        current = None
-    if current == spec_hash(config):
+    if lib.exists() and _current(lib.with_name("manifest.json"), config):
         return lib
     if not allow_generate:
-        state = "missing" if current is None else f"built for spec {current}, not {spec_hash(config)}"
+        try:
+            current = json.loads(lib.with_name("manifest.json").read_text()) if lib.exists() else None
+        except (OSError, ValueError):
+            current = None
+        if current is None:
+            state = "missing"
+        elif current.get("spec_hash") != spec_hash(config):
+            state = f"built for spec {current.get('spec_hash')}, not {spec_hash(config)}"
+        else:
+            state = "built from other sources, flags or tool versions (build digest differs)"
         raise SolverError(f"solver {lib.parent} is {state}; run `sdhl generate --controller {config.controller} "
                           f"--nodes {config.tree.n_max} --out {out}` or drop --no-generate")
     import sys

@@ -17,6 +17,14 @@
 
 #include "${prefix}_condense.h"
 
+/* -DSDHL_IPM_TRACE prints every interior-point iteration to stderr (for debugging a state by hand). */
+#ifdef SDHL_IPM_TRACE
+#include <stdio.h>
+#define IPM_TRACE(...) fprintf(stderr, __VA_ARGS__)
+#else
+#define IPM_TRACE(...) ((void)0)
+#endif
+
 #define NX 5
 #define N_H $horizon            /* horizon N */
 #define NMAX $n_max             /* nodes including the root */
@@ -44,6 +52,8 @@ static const double SIGMA_FLOOR = 1e-12;
 /* Branches whose realisation probability is below this are not added: they carry no weight in the cost (a
  * 1e-12 share of the hinge weight M is below any tolerance of the solution), only variables and round-off. */
 static const double PROB_FLOOR = 1e-12;
+/* scale of the primal residuals: the box [AMIN, AMAX] and the hinge offsets are metres and m/s^2 of order 1-10 */
+static const double PRIMAL_SCALE = 1.0 + (AMAX > -AMIN ? AMAX : -AMIN);
 /* x+ = A x + B u + C w (eq. 6-9), row-major */
 static const double A_DYN[NX * NX] = {$A};
 static const double C_DYN[NX * 2] = {$C};
@@ -55,10 +65,17 @@ static const char SPEC_HASH[] = "$spec_hash";
 enum { IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_VP, IN_AP, IN_GAP_P,
        IN_NPLAN, IN_PLAN };
 enum { INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
-       INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0, INFO_LEN = INFO_X0 + NX };
+       INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0, INFO_KKT = INFO_X0 + NX, INFO_LEN };
 enum { ST_OK = 0, ST_MAX_ITER = 1, ST_NUMERICAL = 2, ST_BAD_INPUT = 3 };
 
 #define IPM_MAX_ITER 80
+/* Convergence: the largest scaled KKT residual (see solve_qp) at most KKT_TOL; complementarity counts at
+ * mu / (KKT_MU_RATIO gscale), so that it is driven about four orders below the residuals (u0 to ~1e-9). A best
+ * iterate within KKT_ACCEPT is returned when the iteration cannot go on (MU_FLOOR, a lost factor, the cap). */
+#define KKT_TOL 1e-10
+#define KKT_ACCEPT 1e-8
+#define KKT_MU_RATIO 1e-4
+#define MU_FLOOR 1e-20
 #define NCON_MAX (2 * NMAX + 2 * N_H)
 
 typedef struct {
@@ -92,7 +109,7 @@ typedef struct {
     int row_of_parent[NMAX], row_depth[NMAX], last_row_at[N_H + 1], bucket[N_H + 1];
     double row_off[NMAX], row_cost[NMAX];
     /* IPM iterates: U, t, slacks and multipliers of (hinge rows | t >= 0 | U >= lb | U <= ub) */
-    double U[N_H], t[NMAX];
+    double U[N_H], t[NMAX], U_best[N_H], kkt, kkt_best;
     double s[NCON_MAX], lam[NCON_MAX], ds[NCON_MAX], dlam[NCON_MAX], rp[NCON_MAX], rc[NCON_MAX];
     /* per iteration: 1/s of every constraint; per hinge row 1/(d1 + d2) and d1/(d1 + d2), d = lam/s */
     double inv_s[NCON_MAX], inv_d12[NMAX], frac1[NMAX];
@@ -589,6 +606,17 @@ static void newton(ws_t *w, const double *rc, double *ds, double *dlam) {
         ds[ou + k] = -w->dU[k] + rp[ou + k];
     }
     for (j = 0; j < mc; ++j) dlam[j] = -(rc[j] + lam[j] * ds[j]) * inv_s[j];
+    /* The two multipliers of a hinge row are tied by a linear equation (lam_j + lam_{nh+j} = M pi_j), which the
+     * step must keep exactly. At a kink both slacks go to zero and lam/s grows like 1/mu, so the rounding of ds
+     * (about 1e-16 absolute) reaches dlam multiplied by lam/s: the tie drifts by more than its tolerance and
+     * the iteration stalls on a residual it cannot reduce (the 13 m failures). So only the multiplier with the
+     * smaller lam/s is taken from its complementarity row; the other follows from the tie. */
+    for (j = 0; j < nh; ++j) {
+        if (lam[j] * inv_s[j] > lam[nh + j] * inv_s[nh + j])
+            dlam[j] = w->rdt[j] - dlam[nh + j];
+        else
+            dlam[nh + j] = w->rdt[j] - dlam[j];
+    }
 }
 
 /* largest a <= 1 with v + a dv >= 0; divides only where the step shrinks */
@@ -642,6 +670,7 @@ static int solve_qp(ws_t *w, int *iters) {
         }
     }
     double mu_prev = INFINITY;
+    w->kkt_best = INFINITY;
     for (it = 0; it < IPM_MAX_ITER; ++it) {
         double mu = 0.0, mu_aff = 0.0, sigma, a_aff, a;
         int stalled;
@@ -650,15 +679,28 @@ static int solve_qp(ws_t *w, int *iters) {
         mu /= mc;
         {
             double rd = norm_inf(w->rdU, n), rdt = norm_inf(w->rdt, nh), rpn = norm_inf(w->rp, mc);
-            /* the dual residual relative to its largest term: near the end the hinge and bound multipliers
-             * (up to M pi) make it a sum of large terms whose rounding alone can exceed an absolute 1e-10 */
-            if (rd <= 1e-10 * w->rd_scale && rdt <= 1e-10 * (1.0 + M_HINGE) && rpn <= 1e-10 && mu <= 1e-14 * gscale) {
+            double kkt;
+            IPM_TRACE("it %2d mu %.3e rd %.3e/%.3e rdt %.3e rp %.3e U0 %.9f\n", it, mu, rd, w->rd_scale, rdt, rpn,
+                      w->U[0]);
+            if (!(mu == mu) || !(rd == rd) || !(rdt == rdt)) break;
+            /* every residual relative to the size of what it sums (the dual one to its largest term: near the
+             * end the hinge and bound multipliers, up to M pi, make it a sum of large terms whose rounding alone
+             * exceeds an absolute tolerance), complementarity relative to the gradient */
+            kkt = maxd(maxd(rd / w->rd_scale, rdt / (1.0 + M_HINGE)), maxd(rpn / PRIMAL_SCALE, mu / (KKT_MU_RATIO * gscale)));
+            if (kkt < w->kkt_best) {
+                w->kkt_best = kkt;
+                memcpy(w->U_best, w->U, sizeof(double) * (size_t)n);
+            }
+            if (kkt <= KKT_TOL) {
                 *iters = it;
+                w->kkt = kkt;
                 return ST_OK;
             }
-            if (!(mu == mu) || !(rd == rd)) return ST_NUMERICAL;
+            /* Below this complementarity the reduced matrix carries lam/s ratios near 1/eps and neither the
+             * factor nor the residuals mean anything more: stop, and judge the best iterate (below). */
+            if (mu <= MU_FLOOR * gscale) break;
         }
-        if (factor(w)) return ST_NUMERICAL;
+        if (factor(w)) break; /* lost positive definiteness in rounding: judge the best iterate */
         /* predictor */
         for (j = 0; j < mc; ++j) w->rc[j] = w->s[j] * w->lam[j];
         newton(w, w->rc, w->ds_aff, w->dlam_aff);
@@ -691,6 +733,7 @@ static int solve_qp(ws_t *w, int *iters) {
                 a = step_length(w, mc);
             }
         }
+        IPM_TRACE("      a_aff %.3e sigma %.3e a %.3e stalled %d\n", a_aff, sigma, a, stalled);
         for (k = 0; k < n; ++k) w->U[k] += a * w->dU[k];
         for (j = 0; j < nh; ++j) w->t[j] += a * w->dt_[j];
         for (j = 0; j < mc; ++j) {
@@ -698,8 +741,16 @@ static int solve_qp(ws_t *w, int *iters) {
             w->lam[j] += a * w->dlam[j];
         }
     }
-    *iters = IPM_MAX_ITER;
-    return ST_MAX_ITER;
+    /* No iterate met KKT_TOL: the best one is still a solution when its residuals are within KKT_ACCEPT, which
+     * happens when rounding keeps one residual a little above the tolerance while complementarity goes on
+     * falling (degenerate vertices: hinges at their kink with inputs at a bound). */
+    *iters = it;
+    w->kkt = w->kkt_best;
+    if (w->kkt_best <= KKT_ACCEPT) {
+        memcpy(w->U, w->U_best, sizeof(double) * (size_t)n);
+        return ST_OK;
+    }
+    return it >= IPM_MAX_ITER ? ST_MAX_ITER : ST_NUMERICAL;
 }
 
 /* eq. 16 at U, with the true max() of the hinge (not the slacks) */
@@ -746,6 +797,7 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     w->n_u = w->depth_max; /* inputs at depths no node reaches are dropped: H is positive definite on the rest */
     gap_row_lengths(w, w->n_u);
     t2 = now_us();
+    w->kkt = 0.0;
     status = w->n_u > 0 ? solve_qp(w, &iters) : ST_OK;
     t3 = now_us();
     for (k = 0; k < w->n_u; ++k) U_out[k] = clampd(w->U[k], AMIN, AMAX);
@@ -761,6 +813,7 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     info[INFO_T_CONDENSE] = t2 - t1;
     info[INFO_T_SOLVE] = t3 - t2;
     for (k = 0; k < NX; ++k) info[INFO_X0 + k] = x0[k];
+    info[INFO_KKT] = w->kkt;
     info[INFO_T_TOTAL] = now_us() - t0;
     if (!isfinite(info[INFO_OBJECTIVE]) || !isfinite(U_out[0])) {
         info[INFO_STATUS] = ST_NUMERICAL;

@@ -27,6 +27,7 @@ IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN
     IN_NPLAN, IN_PLAN = range(13)
 (INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
  INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0) = range(11)
+INFO_KKT = INFO_X0 + 5
 STATUS_NAMES = {0: "ok", 1: "max_iter", 2: "numerical", 3: "bad_input"}
 TREE_FIELDS = ("parent", "depth", "prob", "a_leader", "a_pred", "v_leader", "radar_gap", "p_branch")
 
@@ -49,6 +50,9 @@ class StepResult:
     condense_us: float
     solve_us: float
     x0: tuple[float, ...]
+    # the largest scaled KKT residual of the returned QP solution (stationarity, primal, complementarity)
+    kkt_residual: float = math.nan
+    solver: str = "ipm"  # the QP solver whose solution was returned: "ipm", or "daqp" (the backup)
 
     @property
     def ok(self) -> bool:
@@ -155,7 +159,7 @@ class Controller:
             return self._fallback_result(s, reason, info)
         return StepResult(u[0], tuple(u), info[INFO_OBJECTIVE], "ok", int(info[INFO_ITERS]), int(info[INFO_NODES]),
                           int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE], info[INFO_T_CONDENSE],
-                          info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]))
+                          info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]), info[INFO_KKT])
 
     def _fallback_result(self, s: ControllerInput, reason: str, info: Any) -> StepResult:
         u0 = self.fallback.command(s.v, s.gap_pred, s.v_pred - s.v, self.a_min, self.a_max)

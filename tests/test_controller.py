@@ -304,3 +304,63 @@ def test_branch_distribution_uses_driver_model():
     best = int(np.argmax(p))
     assert -8 / 7 * 0.5 < a[best] < 8 / 7 * 0.75
     assert p[best] > 0.75
+
+
+# The state of the solver issue: x0 at the hinge kink (gap 12.9 m, desired 15 - e 2 = 13 m). Before the fix the
+# IPM stalled on a hinge-dual residual that rounding kept 1.4e-7 above its tolerance and returned max_iter.
+KINK_STATE = ControllerInput(1, 2.64, -0.45, 2.35, 0.81, 12.9, 16.26, 3.26, 2.35, 0.81, 12.9)
+
+
+def _kink_sweep(n: int, seed: int) -> list[ControllerInput]:
+    """States whose predecessor gap straddles the hinge kink, with inputs and speeds at their extremes."""
+    rng = np.random.default_rng(seed)
+    kink = SDHL.vehicle.desired_gap - SDHL.weights.e
+    out = []
+    for i in range(n):
+        k = 1 + i % 2
+        v = float(rng.choice([0.0, 0.3, rng.uniform(0.0, 35.0)]))
+        gap = kink + float(rng.uniform(-0.5, 0.5))
+        v_p = max(0.0, v + float(rng.uniform(-5.0, 5.0)))
+        a, a_p = (float(rng.choice([SDHL.vehicle.a_min, SDHL.vehicle.a_max, rng.uniform(-5, 3)])) for _ in "ab")
+        s, rr = float(rng.uniform(3.0, 60.0)), float(rng.uniform(-5.0, 5.0))
+        if k == 1:
+            out.append(ControllerInput(1, v, a, v_p, a_p, gap, s, max(rr, -v_p), v_p, a_p, gap))
+        else:
+            v_l = max(0.0, v_p + float(rng.uniform(-3, 3)))
+            plan = tuple(float(x) for x in rng.uniform(-5, 3, size=int(rng.integers(0, 11))))
+            out.append(ControllerInput(2, v, a, v_l, float(rng.uniform(-5, 3)), gap + 19.5 + float(rng.uniform(-3, 3)),
+                                       s, max(rr, -v_l), v_p, a_p, gap, plan))
+    return out
+
+
+@pytest.mark.parametrize("nodes", [10, 50, 200])
+def test_step_converges_at_the_hinge_kink_and_matches_clarabel(nodes):
+    config = SDHL.with_nodes(nodes)
+    ctrl = controller(config)
+    r = ctrl.step(KINK_STATE)
+    assert r.ok and r.iterations < 30 and r.kkt_residual <= 1e-8, (r.status, r.iterations, r.kkt_residual)
+    for s in [KINK_STATE, *_kink_sweep(120, seed=nodes)]:
+        r = ctrl.step(s)
+        assert r.ok, (r.status, s)
+        assert r.kkt_residual <= 1e-8
+        ref = solve_reference(node_qp(config, s))
+        assert abs(r.u0 - ref.U[0]) <= 1e-6, (s, r.u0, ref.U[0])
+        assert r.objective == pytest.approx(ref.objective, rel=1e-6)
+
+
+def test_generate_rebuilds_when_the_c_template_changes(tmp_path, monkeypatch):
+    """The spec hash covers the configuration; the build digest covers the rest (template, flags, versions)."""
+    import codegen.generate as gen
+
+    template = tmp_path / "step_template.c"
+    template.write_text(gen.TEMPLATE.read_text())
+    monkeypatch.setattr(gen, "TEMPLATE", template)
+    gen.build_digest.cache_clear()
+    config = SDHL.with_nodes(8)
+    assert gen.build(config, tmp_path / "b").reused is False
+    assert gen.build(config, tmp_path / "b").reused is True
+    template.write_text(template.read_text() + "\n/* one more byte */\n")
+    gen.build_digest.cache_clear()
+    assert gen.build(config, tmp_path / "b").reused is False
+    monkeypatch.undo()
+    gen.build_digest.cache_clear()
