@@ -16,6 +16,9 @@
 #include <time.h>
 
 #include "${prefix}_condense.h"
+#ifndef SDHL_NO_BACKUP
+#include "${prefix}_backup.h"
+#endif
 
 /* -DSDHL_IPM_TRACE prints every interior-point iteration to stderr (for debugging a state by hand). */
 #ifdef SDHL_IPM_TRACE
@@ -65,7 +68,8 @@ static const char SPEC_HASH[] = "$spec_hash";
 enum { IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_VP, IN_AP, IN_GAP_P,
        IN_NPLAN, IN_PLAN };
 enum { INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
-       INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0, INFO_KKT = INFO_X0 + NX, INFO_LEN };
+       INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0, INFO_KKT = INFO_X0 + NX, INFO_SOLVER, INFO_PRIMARY_STATUS, INFO_LEN };
+enum { SOLVER_IPM = 0, SOLVER_BACKUP = 1 };
 enum { ST_OK = 0, ST_MAX_ITER = 1, ST_NUMERICAL = 2, ST_BAD_INPUT = 3 };
 
 #define IPM_MAX_ITER 80
@@ -110,6 +114,7 @@ typedef struct {
     double row_off[NMAX], row_cost[NMAX];
     /* IPM iterates: U, t, slacks and multipliers of (hinge rows | t >= 0 | U >= lb | U <= ub) */
     double U[N_H], t[NMAX], U_best[N_H], kkt, kkt_best;
+    int ipm_iter_cap; /* 0: IPM_MAX_ITER; set by ${prefix}_set_ipm_iter_cap (tests force the backup with it) */
     double s[NCON_MAX], lam[NCON_MAX], ds[NCON_MAX], dlam[NCON_MAX], rp[NCON_MAX], rc[NCON_MAX];
     /* per iteration: 1/s of every constraint; per hinge row 1/(d1 + d2) and d1/(d1 + d2), d = lam/s */
     double inv_s[NCON_MAX], inv_d12[NMAX], frac1[NMAX];
@@ -128,6 +133,9 @@ const char *${prefix}_spec_hash(void) { return SPEC_HASH; }
 int ${prefix}_horizon(void) { return N_H; }
 int ${prefix}_n_max(void) { return NMAX; }
 int ${prefix}_info_len(void) { return INFO_LEN; }
+/* Cap the interior-point iterations of this workspace's steps (0: the default): a test seam to exercise the
+ * backup solver on ordinary states. */
+void ${prefix}_set_ipm_iter_cap(void *workspace, int cap) { ((ws_t *)workspace)->ipm_iter_cap = cap; }
 
 static double now_us(void) {
     struct timespec ts;
@@ -671,7 +679,8 @@ static int solve_qp(ws_t *w, int *iters) {
     }
     double mu_prev = INFINITY;
     w->kkt_best = INFINITY;
-    for (it = 0; it < IPM_MAX_ITER; ++it) {
+    const int max_iter = w->ipm_iter_cap > 0 && w->ipm_iter_cap < IPM_MAX_ITER ? w->ipm_iter_cap : IPM_MAX_ITER;
+    for (it = 0; it < max_iter; ++it) {
         double mu = 0.0, mu_aff = 0.0, sigma, a_aff, a;
         int stalled;
         residuals(w);
@@ -750,7 +759,7 @@ static int solve_qp(ws_t *w, int *iters) {
         memcpy(w->U, w->U_best, sizeof(double) * (size_t)n);
         return ST_OK;
     }
-    return it >= IPM_MAX_ITER ? ST_MAX_ITER : ST_NUMERICAL;
+    return it >= max_iter ? ST_MAX_ITER : ST_NUMERICAL;
 }
 
 /* eq. 16 at U, with the true max() of the hinge (not the slacks) */
@@ -770,6 +779,28 @@ static double objective(ws_t *w) {
         }
     return J;
 }
+
+#ifndef SDHL_NO_BACKUP
+/* The condensed QP of the workspace solved by the backup (DAQP) into w->U; 0 on success. */
+static int backup_solve(ws_t *w, int *iters) {
+    int code = ${prefix}_backup_qp(w->n_u, w->nh, N_H, w->H, w->g, &GAP_ROW[0][0], w->h_start, w->h_off,
+                                   w->h_cost, AMIN, AMAX, w->U, w->t, iters);
+    return code > 0 ? 0 : 1;
+}
+
+/* The last step's condensed QP solved again by the backup alone (the like-for-like peer of `sdhl profile`):
+ * U_out gets its inputs, out = {status (0 ok), iterations, QP time in us}. */
+int ${prefix}_solve_backup(void *workspace, double *U_out, double *out) {
+    ws_t *w = (ws_t *)workspace;
+    double t0 = now_us();
+    int k, iters = 0, code = w->n_u > 0 ? backup_solve(w, &iters) : 0;
+    out[2] = now_us() - t0;
+    out[0] = code;
+    out[1] = iters;
+    for (k = 0; k < w->n_u; ++k) U_out[k] = w->U[k];
+    return code;
+}
+#endif
 
 /* ---------------------------------------------------------------- the step */
 
@@ -799,6 +830,20 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     t2 = now_us();
     w->kkt = 0.0;
     status = w->n_u > 0 ? solve_qp(w, &iters) : ST_OK;
+    info[INFO_PRIMARY_STATUS] = status;
+    info[INFO_SOLVER] = SOLVER_IPM;
+#ifndef SDHL_NO_BACKUP
+    if (status != ST_OK) {
+        /* a second solver of another kind on the same QP before the node gives up the SMPC step */
+        int backup_iters = 0;
+        if (backup_solve(w, &backup_iters) == 0) {
+            status = ST_OK;
+            iters += backup_iters;
+            info[INFO_SOLVER] = SOLVER_BACKUP;
+            w->kkt = NAN; /* the KKT residual is the interior-point method's; DAQP certifies its own optimality */
+        }
+    }
+#endif
     t3 = now_us();
     for (k = 0; k < w->n_u; ++k) U_out[k] = clampd(w->U[k], AMIN, AMAX);
     for (k = w->n_u; k < N_H; ++k) U_out[k] = w->n_u > 0 ? U_out[w->n_u - 1] : 0.0;

@@ -27,7 +27,8 @@ IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN
     IN_NPLAN, IN_PLAN = range(13)
 (INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
  INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0) = range(11)
-INFO_KKT = INFO_X0 + 5
+INFO_KKT, INFO_SOLVER, INFO_PRIMARY_STATUS = INFO_X0 + 5, INFO_X0 + 6, INFO_X0 + 7
+SOLVER_NAMES = {0: "ipm", 1: "daqp"}
 STATUS_NAMES = {0: "ok", 1: "max_iter", 2: "numerical", 3: "bad_input"}
 TREE_FIELDS = ("parent", "depth", "prob", "a_leader", "a_pred", "v_leader", "radar_gap", "p_branch")
 
@@ -101,7 +102,7 @@ class Controller:
         try:
             fn = {name: getattr(lib, f"{prefix}_{name}") for name in
                   ("step", "tree", "condensed", "workspace_size", "spec_hash", "horizon", "n_max", "info_len",
-                   "discretise")}
+                   "discretise", "set_ipm_iter_cap", "solve_backup")}
         except AttributeError as exc:
             raise SolverError(f"{lib_path} lacks symbol {exc}; {_regen_hint(self.config, self.build_dir)}") from None
         fn["spec_hash"].restype = ctypes.c_char_p
@@ -123,6 +124,10 @@ class Controller:
         self._tree_fn.argtypes = (ctypes.c_void_p, ctypes.c_void_p)
         self._condensed_fn = fn["condensed"]
         self._condensed_fn.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+        self._set_cap_fn = fn["set_ipm_iter_cap"]
+        self._set_cap_fn.argtypes = (ctypes.c_void_p, ctypes.c_int)
+        self._backup_fn = fn["solve_backup"]
+        self._backup_fn.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
         self._discretise_fn = fn["discretise"]
         self._discretise_fn.argtypes = (ctypes.c_double, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p)
         self._args = (ctypes.addressof(self._in), ctypes.addressof(self._U), ctypes.addressof(self._info),
@@ -159,7 +164,8 @@ class Controller:
             return self._fallback_result(s, reason, info)
         return StepResult(u[0], tuple(u), info[INFO_OBJECTIVE], "ok", int(info[INFO_ITERS]), int(info[INFO_NODES]),
                           int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE], info[INFO_T_CONDENSE],
-                          info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]), info[INFO_KKT])
+                          info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]), info[INFO_KKT],
+                          SOLVER_NAMES[int(info[INFO_SOLVER])])
 
     def _fallback_result(self, s: ControllerInput, reason: str, info: Any) -> StepResult:
         u0 = self.fallback.command(s.v, s.gap_pred, s.v_pred - s.v, self.a_min, self.a_max)
@@ -187,6 +193,20 @@ class Controller:
         c = (ctypes.c_double * 2)()
         self._condensed_fn(ctypes.addressof(self._ws), ctypes.addressof(H), ctypes.addressof(g), ctypes.addressof(c))
         return [list(H[r * N:(r + 1) * N]) for r in range(N)], list(g), c[0], c[1]
+
+    def set_ipm_iter_cap(self, cap: int) -> None:
+        """Cap the compiled interior-point iterations (0: the default), so that tests can make the primary QP
+        solver fail on ordinary states and exercise the backup."""
+        self._set_cap_fn(ctypes.addressof(self._ws), int(cap))
+
+    def solve_backup(self) -> tuple[str, int, float, list[float]]:
+        """The last step's condensed QP solved by the compiled backup (DAQP) alone: (status, iterations, QP time
+        in us measured in C, inputs at the depths the tree reaches)."""
+        U = (ctypes.c_double * self.horizon)()
+        out = (ctypes.c_double * 3)()
+        self._backup_fn(ctypes.addressof(self._ws), ctypes.addressof(U), ctypes.addressof(out))
+        depth = int(self._info[INFO_DEPTH])
+        return ("ok" if out[0] == 0 else "failed"), int(out[1]), out[2], list(U[:depth])
 
     def discretise(self, mean: float, std: float) -> tuple[list[float], list[float]]:
         """The compiled interval discretisation (eq. 13-14), for checking against the reference."""

@@ -46,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
         "status": result.status,
         "solve_time_us": result.time_us,
         "iterations": result.iterations,
+        "qp_solver": result.solver,
+        "kkt_residual": result.kkt_residual,
         "nodes": result.nodes,
         "tree_depth": result.depth,
         "breakdown_us": {"tree": result.tree_us, "condense": result.condense_us, "solve": result.solve_us},
@@ -58,6 +60,6 @@ def run(args: argparse.Namespace) -> int:
         print_json(out)
     else:
         print(f"u0 = {result.u0:+.4f} m/s^2  status {result.status}  objective {result.objective:.6g}  "
-              f"{result.nodes} nodes, depth {result.depth}, {result.iterations} iterations, "
+              f"{result.nodes} nodes, depth {result.depth}, {result.iterations} iterations ({result.solver}), "
               f"{result.time_us:.1f} us")
     return 0 if result.ok else 1
