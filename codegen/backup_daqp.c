@@ -76,6 +76,8 @@ int ${prefix}_backup_qp(int n, int nh, int ld, const double *H, const double *g,
     daqp_default_settings(&settings);
     settings.primal_tol = 1e-8;
     settings.iter_limit = 10000;
+    settings.cycle_tol = 1000; /* the default 10 gave up (EXIT_CYCLE) on 1-4 % of 200-1000-node trees, whose
+                                 * many hinge rows of one depth share h_d: degenerate, not cycling for good */
     res.x = x;
     res.lam = lam;
     *iters = 0;

@@ -92,6 +92,40 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
     }
 
 
+DRIVER_TEMPLATE = Path(__file__).with_name("driver_template.c")
+
+
+def driver_source(config: SdhlConfig) -> dict[str, str]:
+    """The batch driver program of ``config``'s solver (see driver_template.c): for the sanitizer build and for
+    cross builds run under an emulator, where the library cannot be loaded into Python."""
+    from sdhl_runtime.solver import IN_PLAN, INFO_LEN
+
+    text = Template(DRIVER_TEMPLATE.read_text()).substitute(
+        generator_version=GENERATOR_VERSION, spec_hash=spec_hash(config), prefix=config.solver_name,
+        n_in=IN_PLAN + config.tree.horizon, info_len=INFO_LEN)
+    return {f"{config.solver_name}_driver.c": text}
+
+
+def build_driver(config: SdhlConfig, directory: Path, flags: tuple[str, ...] = ("-O2",), cc: str = "gcc",
+                 backup: bool = True) -> Path:
+    """Write the solver's sources and its driver to ``directory`` and compile them into one executable with
+    ``cc`` and ``flags`` (e.g. the sanitizers); the backup needs the host's DAQP, so a cross build leaves it out."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    sources = {**generate_sources(config), **driver_source(config)}
+    for name, text in sources.items():
+        (directory / name).write_text(text)
+    units = [directory / n for n in sources if n.endswith(".c") and (backup or not n.endswith("_backup.c"))]
+    exe = directory / f"{config.solver_name}_driver"
+    link = backup_link_flags() if backup else ("-DSDHL_NO_BACKUP",)
+    cmd = [cc, "-std=gnu99", "-ffp-contract=off", "-fno-math-errno", *flags, "-o", str(exe), *map(str, units),
+           *link, "-lm"]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise InternalError(f"{cc} failed building {exe.name}: {proc.stderr.strip()[:2000]}")
+    return exe
+
+
 def _backup_header(prefix: str) -> str:
     guard = f"{prefix.upper()}_BACKUP_H"
     return (f"#ifndef {guard}\n#define {guard}\n"

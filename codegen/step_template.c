@@ -781,19 +781,18 @@ static double objective(ws_t *w) {
 }
 
 #ifndef SDHL_NO_BACKUP
-/* The condensed QP of the workspace solved by the backup (DAQP) into w->U; 0 on success. */
+/* The condensed QP of the workspace solved by the backup (DAQP) into w->U; DAQP's exit flag (> 0: solved). */
 static int backup_solve(ws_t *w, int *iters) {
-    int code = ${prefix}_backup_qp(w->n_u, w->nh, N_H, w->H, w->g, &GAP_ROW[0][0], w->h_start, w->h_off,
-                                   w->h_cost, AMIN, AMAX, w->U, w->t, iters);
-    return code > 0 ? 0 : 1;
+    return ${prefix}_backup_qp(w->n_u, w->nh, N_H, w->H, w->g, &GAP_ROW[0][0], w->h_start, w->h_off, w->h_cost,
+                               AMIN, AMAX, w->U, w->t, iters);
 }
 
 /* The last step's condensed QP solved again by the backup alone (the like-for-like peer of `sdhl profile`):
- * U_out gets its inputs, out = {status (0 ok), iterations, QP time in us}. */
+ * U_out gets its inputs, out = {DAQP's exit flag (> 0: solved), iterations, QP time in us}. */
 int ${prefix}_solve_backup(void *workspace, double *U_out, double *out) {
     ws_t *w = (ws_t *)workspace;
     double t0 = now_us();
-    int k, iters = 0, code = w->n_u > 0 ? backup_solve(w, &iters) : 0;
+    int k, iters = 0, code = w->n_u > 0 ? backup_solve(w, &iters) : 1;
     out[2] = now_us() - t0;
     out[0] = code;
     out[1] = iters;
@@ -836,7 +835,7 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     if (status != ST_OK) {
         /* a second solver of another kind on the same QP before the node gives up the SMPC step */
         int backup_iters = 0;
-        if (backup_solve(w, &backup_iters) == 0) {
+        if (backup_solve(w, &backup_iters) > 0) {
             status = ST_OK;
             iters += backup_iters;
             info[INFO_SOLVER] = SOLVER_BACKUP;

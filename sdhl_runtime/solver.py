@@ -28,6 +28,7 @@ IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN
 (INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
  INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0) = range(11)
 INFO_KKT, INFO_SOLVER, INFO_PRIMARY_STATUS = INFO_X0 + 5, INFO_X0 + 6, INFO_X0 + 7
+INFO_LEN = INFO_X0 + 8
 SOLVER_NAMES = {0: "ipm", 1: "daqp"}
 STATUS_NAMES = {0: "ok", 1: "max_iter", 2: "numerical", 3: "bad_input"}
 TREE_FIELDS = ("parent", "depth", "prob", "a_leader", "a_pred", "v_leader", "radar_gap", "p_branch")
@@ -58,6 +59,27 @@ class StepResult:
     @property
     def ok(self) -> bool:
         return self.status == "ok"
+
+
+def write_input(buf: Any, s: ControllerInput, horizon: int) -> None:
+    """Fill the compiled step's input vector (``IN_*`` layout, ``IN_PLAN + horizon`` doubles) from ``s``; plan
+    entries beyond the predecessor's plan keep their old values (the step reads only ``n_plan`` of them)."""
+    buf[IN_FOLLOWER] = s.follower_index
+    buf[IN_V] = s.v
+    buf[IN_A] = s.a
+    buf[IN_VL] = s.v_leader
+    buf[IN_AL] = s.a_leader
+    buf[IN_GAP_L] = s.gap_to_leader
+    buf[IN_RADAR_GAP] = s.leader_radar_gap
+    buf[IN_RANGE_RATE] = s.leader_range_rate
+    buf[IN_VP] = s.v_pred
+    buf[IN_AP] = s.a_pred
+    buf[IN_GAP_P] = s.gap_pred
+    plan = s.pred_plan
+    n_plan = min(len(plan), horizon)
+    buf[IN_NPLAN] = n_plan
+    if n_plan:
+        buf[IN_PLAN:IN_PLAN + n_plan] = plan[:n_plan]
 
 
 def library_path(config: SdhlConfig, build_dir: Path = DEFAULT_BUILD_DIR) -> Path:
@@ -116,7 +138,10 @@ class Controller:
         self._ws = ctypes.create_string_buffer(int(fn["workspace_size"]()))
         self._in = (ctypes.c_double * (IN_PLAN + self.horizon))()
         self._U = (ctypes.c_double * self.horizon)()
-        self._info = (ctypes.c_double * int(fn["info_len"]()))()
+        if int(fn["info_len"]()) != INFO_LEN:
+            raise SolverError(f"{lib_path} has an info vector of {int(fn['info_len']())} entries, this runtime "
+                              f"reads {INFO_LEN}; {_regen_hint(self.config, self.build_dir)}")
+        self._info = (ctypes.c_double * INFO_LEN)()
         self._step = fn["step"]
         self._step.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
         self._step.restype = ctypes.c_int
@@ -139,23 +164,7 @@ class Controller:
 
     def step(self, s: ControllerInput) -> StepResult:
         """One control step. ``s`` must already be validated (``state.from_mapping`` or ``validate()``)."""
-        buf = self._in
-        buf[IN_FOLLOWER] = s.follower_index
-        buf[IN_V] = s.v
-        buf[IN_A] = s.a
-        buf[IN_VL] = s.v_leader
-        buf[IN_AL] = s.a_leader
-        buf[IN_GAP_L] = s.gap_to_leader
-        buf[IN_RADAR_GAP] = s.leader_radar_gap
-        buf[IN_RANGE_RATE] = s.leader_range_rate
-        buf[IN_VP] = s.v_pred
-        buf[IN_AP] = s.a_pred
-        buf[IN_GAP_P] = s.gap_pred
-        plan = s.pred_plan
-        n_plan = min(len(plan), self.horizon)
-        buf[IN_NPLAN] = n_plan
-        if n_plan:
-            buf[IN_PLAN:IN_PLAN + n_plan] = plan[:n_plan]
+        write_input(self._in, s, self.horizon)
         code = self._step(*self._args)
         info = self._info
         u = self._U[:]
@@ -168,7 +177,11 @@ class Controller:
                           SOLVER_NAMES[int(info[INFO_SOLVER])])
 
     def _fallback_result(self, s: ControllerInput, reason: str, info: Any) -> StepResult:
-        u0 = self.fallback.command(s.v, s.gap_pred, s.v_pred - s.v, self.a_min, self.a_max)
+        # The ACC law of fallback.py without a history: as on entering ACC (the reference is the current gap, so
+        # steady platoon following asks for no braking), the predecessor's reported acceleration fed forward. Not
+        # rate limited: this object does not know the command the car applied. The node applies the same law
+        # with its history (last command, reference gap) and the jerk limit, through fallback.FallbackShaper.
+        u0 = self.fallback.command(s.v, s.gap_pred, s.v_pred - s.v, self.a_min, self.a_max, lead_accel=s.a_pred)
         return StepResult(u0, (u0,) * self.horizon, math.nan, f"fallback:{reason}", int(info[INFO_ITERS]),
                           int(info[INFO_NODES]), int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE],
                           info[INFO_T_CONDENSE], info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]))
@@ -206,7 +219,7 @@ class Controller:
         out = (ctypes.c_double * 3)()
         self._backup_fn(ctypes.addressof(self._ws), ctypes.addressof(U), ctypes.addressof(out))
         depth = int(self._info[INFO_DEPTH])
-        return ("ok" if out[0] == 0 else "failed"), int(out[1]), out[2], list(U[:depth])
+        return ("ok" if out[0] > 0 else f"daqp_exit_{int(out[0])}"), int(out[1]), out[2], list(U[:depth])
 
     def discretise(self, mean: float, std: float) -> tuple[list[float], list[float]]:
         """The compiled interval discretisation (eq. 13-14), for checking against the reference."""
