@@ -124,6 +124,24 @@ def rms_jerk(accel: ArrayLike, dt: float) -> float:
     return float(np.sqrt(np.mean(jerk * jerk)))
 
 
+def fallback_max_jerk(u: ArrayLike, shaped: ArrayLike, dt: float) -> float:
+    """Largest command jerk ``|u[n] - u[n-1]| / dt`` over the steps ``n >= 1`` flagged in ``shaped``; 0.0 if none.
+
+    ``u`` is the command the actuator received each step, ``shaped`` (booleans, as long as ``u``) flags the steps
+    whose command came from a fallback law (ACC, STOP) or from the return to SDHL after one: the steps a node's
+    jerk limit governs (:mod:`sdhl_runtime.fallback`), so that a run can be checked against that limit.
+    """
+    cmd = _signal("u", u)
+    flags = np.asarray(shaped, dtype=bool)
+    if flags.shape != cmd.shape:
+        raise ConfigError("shaped", f"must have the shape of u {cmd.shape}, got {flags.shape}")
+    dt = _dt(dt)
+    sel = flags[1:]
+    if not np.any(sel):
+        return 0.0
+    return float(np.max(np.abs(np.diff(cmd))[sel]) / dt)
+
+
 # -- safety --------------------------------------------------------------------------------------------------
 
 
