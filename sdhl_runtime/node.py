@@ -18,6 +18,13 @@ Modes (DESIGN.md, "CAN"):
 * ``STOP`` -- ego sensors stale, or the solver failed ``stop_after_failures`` steps in a row: controlled stop.
   A stop caused by the solver is held until it has solved ``recover_after_successes`` steps in a row.
 
+Fallbacks are not felt (:mod:`sdhl_runtime.fallback`): every ACC and STOP command, including the one of a single
+failed solve, moves at most ``jerk_limit.jerk * dt`` (5 m/s^3 by default) from the last applied command, and ACC's
+reference gap starts at the gap the car has when it enters ACC. After a fallback the command returns to the SMPC's
+within the same limit (mode ``SDHL``, ``node.applied`` is :attr:`~sdhl_runtime.fallback.Applied.RETURN`) until it
+reaches it; after that the SMPC's command is applied unchanged. ``node.applied`` says what each step applied,
+``stats.applied`` counts the steps per kind and ``stats.shaped_at_ns`` lists the steps the limit governed.
+
 The status frame carries the mode and the reason as fault flags; every mode change is recorded.
 
 Beyond E2E, every frame the node uses passes the physical plausibility checks of
@@ -58,13 +65,15 @@ from can_dbc import (
 )
 
 from .config import SdhlConfig
-from .errors import FrameError
-from .fallback import AccLaw, ControlledStop
+from .errors import ConfigError, FrameError
+from .fallback import AccLaw, Applied, ControlledStop, FallbackShaper, JerkLimit, LeadAccelEstimate
 from .plausibility import ActuatorMonitor, PlausibilityLimits, PlausibilityMonitor, Sample, Track
 from .solver import DEFAULT_BUILD_DIR, Controller, StepResult
 from .state import ControllerInput
 
 _SOLVE_TIME_MAX_US = 1_000_000
+_COMMAND_DECIMALS = 2  # AccelDesired's step in sdhl.dbc is 0.01 m/s^2: what the actuator receives
+_COMMAND_RESOLUTION = 10.0 ** -_COMMAND_DECIMALS
 
 
 @dataclass(frozen=True)
@@ -98,6 +107,8 @@ class NodeStats:
     deadline_misses: int = 0
     solver_timeouts: int = 0
     actuator_alarms: int = 0  # steps in which the actuator monitor saw a lag unlike the model's
+    applied: Counter = field(default_factory=Counter)  # steps per Applied value ("sdhl", "acc", "stop", "return")
+    shaped_at_ns: list[int] = field(default_factory=list)  # now_ns of each step whose command the jerk limit governed
 
 
 class ControllerNode:
@@ -117,6 +128,7 @@ class ControllerNode:
         counter_max_delta: int = 3,
         cpu_clock: Callable[[], int] = time.perf_counter_ns,
         plausibility: PlausibilityLimits | None = None,
+        jerk_limit: JerkLimit | None = None,
     ) -> None:
         if not 1 <= follower_index <= can_dbc.MAX_FOLLOWERS:
             raise FrameError("out_of_range", f"follower_index {follower_index} not in 1..{can_dbc.MAX_FOLLOWERS}")
@@ -124,7 +136,7 @@ class ControllerNode:
         self.controller = controller or Controller(config or SdhlConfig(), build_dir=build_dir)
         self.config = self.controller.config
         self.timing = timing or NodeTiming(period_ns=round(self.config.vehicle.dt * 1e9))
-        self.acc = acc or AccLaw()
+        self.acc = acc or AccLaw(min_spacing=self.config.vehicle.desired_gap)
         self.stop = stop or ControlledStop()
         self.stop_after_failures = stop_after_failures
         self.recover_after_successes = recover_after_successes
@@ -137,7 +149,16 @@ class ControllerNode:
         self.mode_changes: list[ModeChange] = []
         self.last_result: StepResult | None = None
         self.last_input: ControllerInput | None = None  # the state of the last SMPC step (after all checks)
-        self.last_command: float = 0.0
+        self.last_command: float = 0.0  # the command sent last (before the encoder rounds it to the DBC's step)
+        if jerk_limit is not None and not isinstance(jerk_limit, JerkLimit):
+            raise ConfigError("jerk_limit", f"must be a JerkLimit (e.g. JerkLimit(jerk=5.0)), got {jerk_limit!r}")
+        self.jerk_limit = jerk_limit or JerkLimit()
+        vehicle = self.config.vehicle
+        period_s = self.timing.period_ns / 1e9
+        self.fallback = FallbackShaper(self.acc, self.stop, self.jerk_limit, period_s, vehicle.a_min, vehicle.a_max,
+                                       resolution=_COMMAND_RESOLUTION)
+        self.lead = LeadAccelEstimate(max_dt=1.5 * period_s)  # the predecessor's acceleration, for ACC
+        self._lead_sample: Sample | None = None
         self._consecutive_failures = 0
         self._consecutive_successes = 0
         self._solver_stop = False
@@ -285,6 +306,7 @@ class ControllerNode:
         self._now_ns = now_ns
         self.plausibility.cross_check(self._latest, self._retract)
         self._watch_actuator()
+        self._watch_lead()
         self._last_tick_ns = now_ns
         leader = self._group_state("leader", now_ns)
         pred = self._group_state("predecessor", now_ns)
@@ -305,13 +327,15 @@ class ControllerNode:
         result: StepResult | None = None
         ego_msg = self._latest[(EgoSensors, self.k)].message
         rr_msg = self._latest[(EgoRangeRate, self.k)].message
+        shaper = self.fallback
+        last = round(self.last_command, _COMMAND_DECIMALS)  # a shaped command starts from what the actuator got
         if ego != "fresh" or ego_msg is None or rr_msg is None:
             mode = Mode.STOP
             speed = ego_msg.speed if ego_msg is not None else float("nan")  # type: ignore[attr-defined]
-            command = self.stop.command(speed, vmin, vmax)
+            command = shaper.stop(last, speed)
         elif leader != "fresh" or pred != "fresh":
             mode = Mode.ACC
-            command = self.acc.command(ego_msg.speed, ego_msg.radar_gap, rr_msg.radar_range_rate, vmin, vmax)
+            command = shaper.acc(last, ego_msg.speed, ego_msg.radar_gap, rr_msg.radar_range_rate, self.lead.value)
         else:
             try:
                 state = self._state().validate()
@@ -345,24 +369,27 @@ class ControllerNode:
             if self._solver_stop:
                 mode = Mode.STOP
                 faults |= Fault.SOLVER_FAULT
-                command = self.stop.command(ego_msg.speed, vmin, vmax)
+                command = shaper.stop(last, ego_msg.speed)
             elif ok and result is not None:
                 mode = Mode.SDHL
-                command = result.u0
-                plan = result.U[:can_dbc.PLAN_LENGTH]
+                command = shaper.sdhl(last, result.u0)  # unchanged, or the return to it after a fallback
+                plan = shaper.plan(command, result.U[:can_dbc.PLAN_LENGTH])
             else:
-                # one failed step: the solver's own fallback (own-radar ACC), said in the status
+                # One failed step: own-radar ACC, said in the status. The same law as the solver's own fallback
+                # (which has no history), applied with this node's: its last command and ACC reference gap.
                 mode = Mode.ACC
-                if result is not None and not result.ok and math.isfinite(result.u0):
-                    command = result.u0
-                else:  # no result, or one that looked fine but is unusable: the node's own ACC law
-                    command = self.acc.command(ego_msg.speed, ego_msg.radar_gap, rr_msg.radar_range_rate, vmin, vmax)
+                command = shaper.acc(last, ego_msg.speed, ego_msg.radar_gap, rr_msg.radar_range_rate,
+                                     self.lead.value)
         if not math.isfinite(command):  # never reached by the laws above; a last guard, said in the status
             faults |= Fault.SOLVER_FAULT
-            command = self.stop.command(float("nan"), vmin, vmax)
+            command = shaper.stop(last, float("nan"))
         command = min(max(command, vmin), vmax)  # a controller never emits a command outside its bounds
         self.last_result = result
         self.last_command = command
+        applied = shaper.applied
+        self.stats.applied[applied.value] += 1
+        if applied.shaped:
+            self.stats.shaped_at_ns.append(now_ns)
         if self._rejected_since_status:
             faults |= Fault.FRAME_REJECTED
             self._rejected_since_status = False
@@ -379,13 +406,27 @@ class ControllerNode:
         solve_us = min(int(compute_ns // 1000), _SOLVE_TIME_MAX_US)
         enc = self.encoder
         return [
-            enc.encode(AccelCommand(self.k, round(command, 2), mode)),
+            enc.encode(AccelCommand(self.k, round(command, _COMMAND_DECIMALS), mode)),
             enc.encode(ControllerStatus(self.k, mode, faults, solve_us)),
             enc.encode(VehiclePlan(self.k, tuple(plan))),
         ]
 
     _plan_fresh = False
     _now_ns = 0
+
+    def _watch_lead(self) -> None:
+        """Feed the predecessor-acceleration estimate (ACC's feedforward) once per new range-rate sample."""
+        cur = self._latest[(EgoRangeRate, self.k)].cur
+        ego = self._latest[(EgoSensors, self.k)].message
+        if cur is None or ego is None or cur is self._lead_sample:
+            return
+        self._lead_sample = cur
+        self.lead.update(cur.at_ns / 1e9, cur.message.radar_range_rate, ego.accel)  # type: ignore[attr-defined]
+
+    @property
+    def applied(self) -> Applied:
+        """What the last step applied: the SMPC's command unchanged, ACC, STOP, or the return to SDHL."""
+        return self.fallback.applied
 
     @staticmethod
     def _usable(result: StepResult, vmin: float, vmax: float) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import random
 
 import can
@@ -24,6 +25,8 @@ from can_dbc import (
 )
 from sdhl_runtime import ControllerNode
 from sdhl_runtime.config import SdhlConfig
+from sdhl_runtime.errors import ConfigError
+from sdhl_runtime.fallback import Applied, JerkLimit
 from sdhl_runtime.runner import RealtimeRunner
 
 from _solvers import ensure
@@ -39,14 +42,16 @@ def build_dir():
 class Platoon:
     """Frames of a steady platoon at 17 m/s, with an encoder per sender so counters roll as on a real bus."""
 
-    def __init__(self, k: int = 2) -> None:
+    def __init__(self, k: int = 2, v: float = 17.0) -> None:
         self.k = k
         self.enc = can_dbc.Encoder()
-        self.v = 17.0
+        self.v = v
+        d = SdhlConfig().driver  # the leader at the driver model's equilibrium gap for v
+        self.leader_gap = d.s_c * (math.atanh(2.0 * v / d.v0 - math.tanh(d.alpha)) + d.alpha)
 
     def leader(self) -> list[can.Message]:
         e = self.enc
-        return [e.encode(LeaderState(self.v, 0.0)), e.encode(LeaderRadar(19.42, 0.0)),
+        return [e.encode(LeaderState(self.v, 0.0)), e.encode(LeaderRadar(round(self.leader_gap, 2), 0.0)),
                 e.encode(LeaderPosition(1000.0))]
 
     def predecessor(self) -> list[can.Message]:
@@ -117,7 +122,7 @@ def test_ego_sensor_loss_commands_a_controlled_stop(build_dir):
     for n in range(5):
         feed(node, p.all(), n * PERIOD)
         node.tick(n * PERIOD)
-    for n in range(5, 12):
+    for n in range(5, 14):  # stale after 3 periods, then the stop's deceleration reached at 5 m/s^3 (0.6 s)
         feed(node, p.leader() + p.predecessor(), n * PERIOD)
         out = outputs(node.tick(n * PERIOD))
     assert out[AccelCommand].mode == Mode.STOP
@@ -201,6 +206,127 @@ def test_ten_thousand_random_frames_never_raise_and_are_all_accounted(build_dir)
     assert st.received == 10_000
     assert st.accepted + st.ignored + sum(st.rejected.values()) == st.received
     assert set(st.rejected) <= set(can_dbc.REJECT_REASONS)
+
+
+# --- fallbacks that are not felt (issue 12, item 4) -----------------------------------------------------------
+
+STEP = JerkLimit().jerk * PERIOD / 1e9  # 0.5 m/s^2: the most a shaped command moves in one step
+
+
+class Drive:
+    """A node fed a platoon's frames at injected times, recording every command, mode and what was applied."""
+
+    def __init__(self, node: ControllerNode, platoon: Platoon) -> None:
+        self.node, self.p, self.n = node, platoon, 0
+        self.seen: list[tuple[float, Mode, Applied, tuple[float, ...]]] = []
+
+    def run(self, steps: int, frames=None) -> list[tuple[float, Mode, Applied, tuple[float, ...]]]:
+        out = []
+        for _ in range(steps):
+            now = self.n * PERIOD
+            feed(self.node, (frames or self.p.all)(), now)
+            o = outputs(self.node.tick(now))
+            cmd = o[AccelCommand]
+            assert cmd.accel == pytest.approx(self.node.last_command, abs=0.005)
+            assert -5.0 <= cmd.accel <= 3.0  # the bounds always hold
+            out.append((cmd.accel, cmd.mode, self.node.applied, o[VehiclePlan].accels))
+            self.n += 1
+        self.seen += out
+        return out
+
+    def steps(self) -> list[float]:
+        """|change| of the command (as sent) into each step whose command the jerk limit governed."""
+        u = [s[0] for s in self.seen]
+        return [abs(u[i] - u[i - 1]) for i in range(1, len(u)) if self.seen[i][2].shaped]
+
+
+@pytest.mark.parametrize("v", [15.0, 17.0])
+def test_one_failed_solve_at_a_platoon_gap_moves_the_command_by_at_most_jerk_dt(build_dir, v):
+    """The SMPC fails for one step at 15 m: the old 5 m + 1.8 s ACC commanded about -4 m/s^2 at once."""
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    d = Drive(node, Platoon(1, v))
+    settled = d.run(10)[-1][0]
+    real = node.controller._step
+    node.controller._step = lambda *a: 2  # noqa: SLF001 - one injected numerical failure
+    (failed,) = d.run(1)
+    node.controller._step = real
+    assert failed[1] == Mode.ACC and failed[2] is Applied.ACC
+    assert abs(failed[0] - settled) <= STEP + 1e-9
+    assert failed[0] >= settled - 0.1  # holding the platoon's gap asks for (almost) nothing: no phantom brake
+    after = d.run(6)
+    assert after[0][1] == Mode.SDHL and after[0][2] is Applied.RETURN  # the mode says SDHL; the return is bumpless
+    assert after[-1][2] is Applied.SDHL
+    assert max(d.steps()) <= STEP + 1e-9
+    assert node.stats.applied["acc"] == 1 and node.stats.applied["return"] >= 1
+    assert node.stats.shaped_at_ns[0] == 10 * PERIOD
+
+
+def test_leader_loss_acc_ramps_from_the_last_command_and_keeps_the_platoon_gap(build_dir):
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    p = Platoon(1)
+    d = Drive(node, p)
+    d.run(10)
+    acc = d.run(30, frames=p.ego)  # the leader falls silent
+    modes = [s[1] for s in acc]
+    assert Mode.ACC in modes
+    first = modes.index(Mode.ACC)
+    in_acc = acc[first:]
+    assert all(s[2] is Applied.ACC for s in in_acc)
+    # the reference opens from the platoon's 15 m at 1 m/s (these frames hold the gap at 15 m, so the gap error
+    # grows 0.1 m a step): a gentle, growing deceleration from nothing, not the old law's -4.7 m/s^2 at once
+    assert node.fallback.acc_reference == pytest.approx(15.0 + 0.1 * (len(in_acc) - 1))
+    k_gap = node.acc.k_gap
+    assert [s[0] for s in in_acc] == pytest.approx([-k_gap * 0.1 * i for i in range(len(in_acc))], abs=0.01)
+    back = d.run(8)  # the leader returns
+    assert back[-1][1] == Mode.SDHL and back[-1][2] is Applied.SDHL
+    assert max(d.steps()) <= STEP + 1e-9
+
+
+def test_ego_loss_stop_ramps_at_the_jerk_limit(build_dir):
+    node = ControllerNode(follower_index=2, build_dir=build_dir)
+    p = Platoon(2)
+    d = Drive(node, p)
+    start = d.run(5)[-1][0]
+    stop = [s for s in d.run(12, frames=lambda: p.leader() + p.predecessor()) if s[1] == Mode.STOP]
+    assert [s[2] for s in stop] == [Applied.STOP] * len(stop)
+    expected = [max(start - STEP * (i + 1), node.stop.decel) for i in range(len(stop))]
+    assert [s[0] for s in stop] == pytest.approx(expected, abs=0.01)
+    assert stop[-1][0] == pytest.approx(node.stop.decel)
+    assert max(d.steps()) <= STEP + 1e-9
+
+
+def test_return_from_a_solver_stop_to_sdhl_is_bumpless(build_dir):
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    d = Drive(node, Platoon(1))
+    d.run(5)
+    real = node.controller._step
+    node.controller._step = lambda *a: 2  # noqa: SLF001 - injected failures: ACC, then STOP
+    failing = d.run(8)
+    assert [s[1] for s in failing][:3] == [Mode.ACC, Mode.ACC, Mode.STOP]
+    assert failing[-1][0] == pytest.approx(node.stop.decel)
+    node.controller._step = real
+    held = d.run(node.recover_after_successes - 1)
+    assert all(s[1] == Mode.STOP for s in held)  # held until the solver has proven itself
+    back = d.run(10)
+    ramp = [s for s in back if s[2] is Applied.RETURN]
+    assert ramp and all(s[1] == Mode.SDHL for s in ramp)  # the mode keeps its meaning
+    assert ramp[0][0] == pytest.approx(node.stop.decel + STEP)
+    assert ramp[0][3][0] == pytest.approx(ramp[0][0], abs=0.01)  # the plan broadcast starts with the ramp
+    assert back[-1][2] is Applied.SDHL
+    assert back[-1][0] == pytest.approx(node.last_result.u0, abs=0.005)  # then the SMPC's command, unchanged
+    assert max(d.steps()) <= STEP + 1e-9
+
+
+def test_the_jerk_limit_is_a_node_parameter(build_dir):
+    node = ControllerNode(follower_index=2, build_dir=build_dir, jerk_limit=JerkLimit(2.0))
+    p = Platoon(2)
+    d = Drive(node, p)
+    d.run(5)
+    d.run(12, frames=lambda: p.leader() + p.predecessor())
+    assert max(d.steps()) == pytest.approx(0.2, abs=1e-9)
+    with pytest.raises(ConfigError) as err:
+        ControllerNode(follower_index=2, build_dir=build_dir, jerk_limit=5.0)
+    assert err.value.field == "jerk_limit"
 
 
 class FakeClockBus(can.BusABC):
