@@ -58,9 +58,9 @@ from sdhl_runtime.runner import LockstepRunner, drain
 from sdhl_runtime.solver import DEFAULT_BUILD_DIR, Controller
 
 from .faults import FaultInjector, FaultSchedule
-from .metrics import summarize
+from .metrics import fallback_max_jerk, summarize
 from .profiles import PiecewiseAccelProfile
-from .world import TRAJECTORY_COLUMNS, World
+from .world import TRAJECTORY_COLUMNS, Trajectories, World
 
 BUSES = ("virtual", "socketcan")
 # DBC ranges a sensor saturates at (see can_dbc/sdhl.dbc)
@@ -519,10 +519,30 @@ class SilRun:
                 for n in self.nodes],
             "error": None,
         })
+        m["fallback_max_jerk"] = [self._fallback_max_jerk(traj, node) for node in self.nodes]
+        m["fallback_jerk_limit"] = [node.jerk_limit.jerk for node in self.nodes]
         if self.injector is not None:
             m["fault_schedule"] = self.injector.schedule.name
             m["faults"] = self.injector.report(self.evidence)
         return m
+
+    def _fallback_max_jerk(self, traj: Trajectories, node: ControllerNode) -> float:
+        """The largest jerk of the commands follower ``node.k``'s actuator received in its fallback steps: those in
+        ACC or STOP and the first one after them (from the trajectories alone, so a return that jumps is caught
+        whatever the node says), and those the node says its jerk limit governed (``stats.shaped_at_ns``: the
+        whole return to SDHL; step ``n`` ticks at ``n * dt``)."""
+        rows = traj.t.size - 1  # the last row holds the state, no command
+        if rows < 1:
+            return 0.0
+        i = traj.follower(node.k)
+        fallback = np.isin(traj.mode[:rows, i], (Mode.ACC.name, Mode.STOP.name))
+        shaped = fallback.copy()
+        shaped[1:] |= fallback[:-1]
+        for at_ns in node.stats.shaped_at_ns:
+            n = at_ns // self.dt_ns
+            if 0 <= n < rows:
+                shaped[n] = True
+        return fallback_max_jerk(traj.u[:rows, i], shaped, self.config.vehicle.dt)
 
 
 def _describe(error: BaseException, stop_signal: int | None) -> str:

@@ -40,6 +40,7 @@ from sdhl_runtime import ControllerNode
 from sdhl_runtime.cli import main
 from sdhl_runtime.config import SdhlConfig
 from sdhl_runtime.errors import ConfigError
+from sdhl_runtime.fallback import JerkLimit
 from sdhl_runtime.plausibility import PLAUSIBILITY_REJECT_REASONS, PlausibilityLimits
 
 from _solvers import ROOT, ensure
@@ -258,6 +259,28 @@ def test_fault_scenario(build_dir, name):
     st = [n.stats for n in run.nodes]
     assert all(s.received == s.accepted + s.ignored + sum(s.rejected.values()) for s in st)
     assert set().union(*(s.rejected for s in st)) <= set(can_dbc.REJECT_REASONS) | set(PLAUSIBILITY_REJECT_REASONS)
+
+
+@pytest.mark.parametrize("name", ["solver_timeout", "solver_nonfinite", "stuck", "drop"])
+def test_fallback_commands_never_exceed_the_jerk_limit(build_dir, name):
+    """Issue 12, item 4: in fault runs that trigger fallbacks (ACC, STOP, the return to SDHL), the command the
+    actuator received never moved faster than the node's jerk limit in those steps (``fallback_max_jerk``, from
+    the trajectories' ``u``); the runs without one report 0.0."""
+    run, m = sil(build_dir, BUILTIN[name], solve_timeout_ms=50.0)
+    limit = JerkLimit().jerk
+    assert m["fallback_jerk_limit"] == [limit, limit]
+    shaped = [bool(n.stats.shaped_at_ns) for n in run.nodes]
+    assert any(shaped)
+    for k, (jerk, had) in enumerate(zip(m["fallback_max_jerk"], shaped), start=1):
+        assert jerk <= limit + 1e-9, (k, jerk)
+        assert (jerk > 0.5 * limit) if had else (jerk == 0.0), (k, jerk)  # where there was a fallback, it bound
+    assert m["collisions"] == [0, 0]
+
+
+def test_a_clean_run_reports_no_fallback_jerk(build_dir):
+    run, m = sil(build_dir, BUILTIN["none"], duration=20.0)
+    assert m["fallback_max_jerk"] == [0.0, 0.0]
+    assert all(n.stats.applied == {"sdhl": n.stats.steps} for n in run.nodes)
 
 
 def test_clean_runs_have_no_evidence_at_all(build_dir):
