@@ -80,7 +80,7 @@ KINK_TOL = 1e-6  # m (hinge argument) and m/s^2 (bounds): within it a constraint
 KINK_HINGE = 1  # predecessor gap within 0.5 m of desired_gap - e
 KINK_LEADER_EDGE = 2  # the driver model's mean within 0.1 m/s^2 of an interval edge
 KINK_STANDSTILL = 4  # leader, predecessor or ego below 0.1 m/s
-KINK_PROB_FLOOR = 8  # a root branch probability within [1e-15, 1e-9] (around the tree's PROB_FLOOR 1e-12)
+KINK_PROB_FLOOR = 8  # a root branch probability within [1e-13, 1e-11] (around the tree's PROB_FLOOR 1e-12)
 KINKS: dict[str, int] = {"hinge": KINK_HINGE, "leader_edge": KINK_LEADER_EDGE, "standstill": KINK_STANDSTILL,
                          "prob_floor": KINK_PROB_FLOOR}
 
@@ -853,7 +853,7 @@ def kink_bits(corpus: Corpus, config: SdhlConfig) -> np.ndarray:
         cdf = ndtr((edges[None, 1:-1] - mean[:, None]) / std[:, None])
     cdf = np.column_stack([np.zeros(len(corpus)), cdf, np.ones(len(corpus))])
     p = np.diff(cdf, axis=1)
-    tiny = np.any((p >= 1e-15) & (p <= 1e-9), axis=1) & (std > 0)
+    tiny = np.any((p >= 1e-13) & (p <= 1e-11), axis=1) & (std > 0)
     bits |= np.where(tiny, KINK_PROB_FLOOR, 0).astype(np.int8)
     return bits
 
@@ -1032,6 +1032,7 @@ class ReferenceCheck:
     u0_err: np.ndarray
     objective_err: np.ndarray  # relative, as OBJECTIVE_RTOL
     py_kkt: np.ndarray
+    ref_kkt: np.ndarray  # the same certificate for Clarabel's solution (computed where the two disagree)
     ref_status: list[str]
     compiled_ok: np.ndarray
     seconds: float
@@ -1053,6 +1054,7 @@ def reference_check(corpus: Corpus, run: SolverRun, idx: np.ndarray, progress: b
     u0_err = np.full(n, np.nan)
     obj_err = np.full(n, np.nan)
     py_kkt = np.full(n, np.nan)
+    ref_kkt = np.full(n, np.nan)
     ref_status: list[str] = []
     ok = np.array([run.status[p] == "ok" for p in pos], dtype=bool)
     t0 = time.perf_counter()
@@ -1067,7 +1069,10 @@ def reference_check(corpus: Corpus, run: SolverRun, idx: np.ndarray, progress: b
         u0_err[j] = abs(run.u0[p] - ref.U[0])
         obj_err[j] = abs(run.objective[p] - ref.objective) / max(1.0, abs(ref.objective))
         py_kkt[j] = python_kkt_residual(qp, run.U[p])
-    return ReferenceCheck(idx, u0_err, obj_err, py_kkt, ref_status, ok, time.perf_counter() - t0)
+        if not (u0_err[j] <= U0_TOL and obj_err[j] <= OBJECTIVE_RTOL and py_kkt[j] <= PY_KKT_TOL):
+            # which of the two is off: the same certificate for Clarabel's solution
+            ref_kkt[j] = python_kkt_residual(qp, ref.U)
+    return ReferenceCheck(idx, u0_err, obj_err, py_kkt, ref_kkt, ref_status, ok, time.perf_counter() - t0)
 
 
 def optimum_kinks(qp: Any, U: Sequence[float], tol: float = KINK_TOL) -> dict[str, int]:
@@ -1193,7 +1198,7 @@ def summarize(corpus: Corpus, runs: Sequence[SolverRun], ref: ReferenceCheck, ki
                              "tol": KKT_TOL},
             "backup_solver": {"reported": run.has_solver, "uses": int(run.backup.sum()) if run.has_solver else None},
             "bounds_active_steps": {"1+": int((at_bound >= 1).sum()), "3+": int((at_bound >= 3).sum()),
-                                    "all": int((ok & (at_bound >= run.depth) & (run.depth > 0)).sum())},
+                                    "6+": int((at_bound >= 6).sum()), "max": int(at_bound.max(initial=0))},
             "depth": _pct(run.depth[ok].astype(float)),
             "seconds": round(run.seconds, 1), "us_per_state": round(1e6 * run.seconds / max(run.idx.size, 1), 1),
             "examples": examples,
@@ -1212,7 +1217,8 @@ def summarize(corpus: Corpus, runs: Sequence[SolverRun], ref: ReferenceCheck, ki
         "seconds": round(ref.seconds, 1),
         "examples": [_example(corpus, int(ref.idx[j]), runs[0],
                               f"u0 err {ref.u0_err[j]:.3g}, objective rel err {ref.objective_err[j]:.3g}, "
-                              f"python kkt {ref.py_kkt[j]:.3g}, clarabel {ref.ref_status[j]}")
+                              f"independent KKT {ref.py_kkt[j]:.3g} (Clarabel's: {ref.ref_kkt[j]:.3g}), "
+                              f"clarabel {ref.ref_status[j]}")
                      for j in _spread(np.flatnonzero(mism), max_examples)],
     }
     out["failures"] = total_failures

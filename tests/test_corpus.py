@@ -194,6 +194,29 @@ def test_checker_reports_failures_with_reproducible_states(sample: Corpus, tmp_p
         assert e["reproduce"].startswith("sdhl solve --state")
 
 
+def test_reference_check_catches_a_wrong_solution(sample: Corpus):
+    """A solution 1e-4 off Clarabel's is a mismatch, and the independent certificate says which one is off."""
+    from _solvers import controller
+
+    real = controller(SdhlConfig())
+
+    class Off:
+        def step(self, s):
+            r = real.step(s)
+            u = tuple(min(max(x - 1e-4, -5.0), 3.0) for x in r.U)
+            return dataclasses.replace(r, u0=u[0], U=u)
+
+    idx = stratified(sample, 40)
+    run = run_solver(sample, idx, SdhlConfig(), TEST_BUILD, progress=False, controller=Off())
+    ref = reference_check(sample, run, idx, progress=False)
+    bad = ref.mismatched()
+    assert bad.sum() >= 0.9 * ref.compiled_ok.sum()
+    assert np.all(ref.py_kkt[bad] > ref.ref_kkt[bad])  # the shifted solution is the one off, not Clarabel's
+    summary = summarize(sample, [run], ref, sample.kinks(), max_examples=3)
+    assert not summary["ok"] and summary["reference"]["mismatches"] == int(bad.sum())
+    assert "Clarabel's" in summary["reference"]["examples"][0]["why"]
+
+
 def test_cli_check_prints_the_summary_and_exit_status(sample: Corpus, tmp_path, capsys):
     small = sample.select(stratified(sample, 400))
     small.save(tmp_path)
