@@ -883,6 +883,23 @@ int ${prefix}_tree(const void *workspace, double *out) {
     return n;
 }
 
+/* Copy the last QP's hinge rows out (merged and grouped by depth): depth (as doubles), offset and weight of each
+ * row j, which stands for M pi_j max(GAP_ROW[depth-1].U + offset_j, 0); returns their number. */
+int ${prefix}_hinge_rows(const void *workspace, double *depth, double *offset, double *weight) {
+    const ws_t *w = (const ws_t *)workspace;
+    int d, j;
+    for (d = 1; d <= N_H; ++d)
+        for (j = w->h_start[d - 1]; j < w->h_start[d]; ++j) {
+            depth[j] = d;
+            offset[j] = w->h_off[j];
+            weight[j] = w->h_cost[j];
+        }
+    return w->nh;
+}
+
+/* Copy GAP_ROW (N x N row-major): the hinge's row of Gamma at every depth. */
+void ${prefix}_gap_rows(double *out) { memcpy(out, GAP_ROW, sizeof GAP_ROW); }
+
 /* Copy the last condensed QP out: H (N x N row-major), g (N), const (quadratic + hinge constants). */
 int ${prefix}_condensed(const void *workspace, double *H, double *g, double *constants) {
     const ws_t *w = (const ws_t *)workspace;

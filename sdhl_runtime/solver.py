@@ -124,7 +124,7 @@ class Controller:
         try:
             fn = {name: getattr(lib, f"{prefix}_{name}") for name in
                   ("step", "tree", "condensed", "workspace_size", "spec_hash", "horizon", "n_max", "info_len",
-                   "discretise", "set_ipm_iter_cap", "solve_backup")}
+                   "discretise", "set_ipm_iter_cap", "solve_backup", "hinge_rows", "gap_rows")}
         except AttributeError as exc:
             raise SolverError(f"{lib_path} lacks symbol {exc}; {_regen_hint(self.config, self.build_dir)}") from None
         fn["spec_hash"].restype = ctypes.c_char_p
@@ -153,6 +153,10 @@ class Controller:
         self._set_cap_fn.argtypes = (ctypes.c_void_p, ctypes.c_int)
         self._backup_fn = fn["solve_backup"]
         self._backup_fn.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+        self._hinge_rows_fn = fn["hinge_rows"]
+        self._hinge_rows_fn.argtypes = (ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)
+        self._gap_rows_fn = fn["gap_rows"]
+        self._gap_rows_fn.argtypes = (ctypes.c_void_p,)
         self._discretise_fn = fn["discretise"]
         self._discretise_fn.argtypes = (ctypes.c_double, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p)
         self._args = (ctypes.addressof(self._in), ctypes.addressof(self._U), ctypes.addressof(self._info),
@@ -206,6 +210,18 @@ class Controller:
         c = (ctypes.c_double * 2)()
         self._condensed_fn(ctypes.addressof(self._ws), ctypes.addressof(H), ctypes.addressof(g), ctypes.addressof(c))
         return [list(H[r * N:(r + 1) * N]) for r in range(N)], list(g), c[0], c[1]
+
+    def hinge_rows(self) -> tuple[list[int], list[float], list[float], list[list[float]]]:
+        """The last step's merged hinge rows: depth, offset and weight of each (the row stands for
+        weight * max(gap_rows[depth - 1] . U + offset, 0)), and the gap rows of every depth (N x N)."""
+        N, n = self.horizon, self.n_max
+        depth, off, cost = ((ctypes.c_double * n)() for _ in range(3))
+        nh = self._hinge_rows_fn(ctypes.addressof(self._ws), ctypes.addressof(depth), ctypes.addressof(off),
+                                 ctypes.addressof(cost))
+        rows = (ctypes.c_double * (N * N))()
+        self._gap_rows_fn(ctypes.addressof(rows))
+        return ([int(d) for d in depth[:nh]], list(off[:nh]), list(cost[:nh]),
+                [list(rows[r * N:(r + 1) * N]) for r in range(N)])
 
     def set_ipm_iter_cap(self, cap: int) -> None:
         """Cap the compiled interior-point iterations (0: the default), so that tests can make the primary QP

@@ -37,7 +37,7 @@ def profile_run(tmp_path_factory):
         controller(SdhlConfig().with_nodes(n))
     png = tmp_path_factory.mktemp("profile") / "fig14.png"
     proc = _cli(*TINY, "--peers", "all", "--peer-nodes", "8", "--peer-states", "3", "--peer-repeat", "1",
-                "--json", "--plot", str(png))
+                "--compiled-states", "40", "--json", "--plot", str(png))
     assert proc.returncode == 0, proc.stderr
     return json.loads(proc.stdout), png
 
@@ -84,6 +84,43 @@ def test_every_peer_agrees_with_our_u0(profile_run):
         assert p["agree"] and p["failures"] == [], (name, p)
         assert p["median_us"] > 0 and p["ratio"] > 0
         assert p["timed"] and p["solver"]
+
+
+def test_compiled_peers_solve_our_qp_and_agree(profile_run):
+    """DAQP (C, the backup), PIQP and ProxSuite on the QP our IPM solves: timed by their own clocks, with
+    iterations, failures and agreement per size."""
+    report, _ = profile_run
+    compiled = report["compiled_peers"]
+    assert compiled["names"] == ["daqp", "piqp", "proxsuite"] and compiled["states"] == 40
+    assert [e["nodes"] for e in compiled["results"]] == list(SIZES)
+    for e in compiled["results"]:
+        assert e["ours"]["failures"] == 0 and e["ours"]["ratio_to_ours"] == 1.0
+        for name in ("ours", *compiled["names"]):
+            p = e[name]
+            assert "unavailable" not in p, p
+            assert p["qp_median_us"] > 0 and p["qp_p99_us"] >= p["qp_median_us"] and p["iterations_median"] >= 1
+        # DAQP and PIQP solve every QP; ProxSuite's failures are counted, not hidden
+        for name in ("daqp", "piqp"):
+            assert e[name]["failures"] == 0
+            assert e[name]["max_u0_difference"] <= 1e-5 and abs(e[name]["max_objective_gap"]) <= 1e-7
+
+
+def test_compiled_qp_export_is_the_qp_the_step_solved():
+    """The exported condensed QP with the merged hinge rows: our U is its minimiser (no feasible descent found by
+    Clarabel on the same data), and its objective plus the constants is the step's eq. 16 objective."""
+    from codegen.compiled_peers import condensed_qp
+
+    config = SdhlConfig()
+    ctrl = controller(config)
+    stream = record_stream(lambda: controller(config), default_scenarios(duration=8.0), config=config)
+    for s in stream.subset(25):
+        r = ctrl.step(s)
+        qp = condensed_qp(ctrl, r.depth)
+        _, _, c_quad, c_hinge = ctrl.condensed()
+        U = np.array(r.U[:r.depth])
+        assert qp.objective(U) + c_quad + c_hinge == pytest.approx(r.objective, rel=1e-9)
+        ref = solve_reference(node_qp(config, s))
+        assert qp.objective(np.array(ref.U[:r.depth])) + c_quad + c_hinge >= r.objective - 1e-7 * abs(r.objective)
 
 
 def test_plot_writes_a_png(profile_run):

@@ -119,6 +119,22 @@ def _peer_list(text: str) -> tuple[str, ...]:
     return tuple(dict.fromkeys(names))
 
 
+COMPILED_PEER_NAMES = ("daqp", "piqp", "proxsuite")
+
+
+def _compiled_peer_list(text: str) -> tuple[str, ...]:
+    if text == "none":
+        return ()
+    if text == "all":
+        return COMPILED_PEER_NAMES
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [n for n in names if n not in COMPILED_PEER_NAMES]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown compiled peer {bad[0] if bad else text!r}; choose from none, all, "
+                                         f"{', '.join(COMPILED_PEER_NAMES)}")
+    return names
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("profile", help="latency of the compiled step on replayed closed-loop states, and peers")
     p.add_argument("--nodes", type=_node_list, default=DEFAULT_NODES,
@@ -136,6 +152,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="states of the stream the peers solve, spread over it (default 20)")
     p.add_argument("--peer-repeat", type=_int_at_least(1), default=3,
                    help="timed solves per peer and state (default 3)")
+    p.add_argument("--compiled-peers", type=_compiled_peer_list, default=COMPILED_PEER_NAMES,
+                   help="like-for-like compiled peers on our condensed QP: none, all, or a list of "
+                        "daqp,piqp,proxsuite (default all)")
+    p.add_argument("--compiled-states", type=_int_at_least(1), default=300,
+                   help="states of the stream the compiled peers solve, spread over it (default 300)")
     p.add_argument("--duration", type=_positive_float, default=30.0,
                    help="simulated seconds of each recorded scenario (default 30, of which 5 s settle)")
     p.add_argument("--stream-nodes", type=_node_count, default=50,
@@ -245,9 +266,13 @@ def _strip_c_comments(text: str) -> str:
 
 
 def c_allocations(directory: Path, library: Path) -> dict[str, Any]:
-    """Calls of malloc/calloc/realloc/free in the generated sources, and such imports of the library (nm)."""
+    """Calls of malloc/calloc/realloc/free in the sources of the step's path (everything but the backup QP
+    solver, which allocates and runs only when the interior-point method fails), and such imports of that path
+    compiled on its own (-DSDHL_NO_BACKUP, nm): the step allocates nothing, by construction and by linking."""
+    from codegen.generate import compile_sources
+
     calls = []
-    sources = sorted(directory.glob("*.c"))
+    sources = sorted(p for p in directory.glob("*.c") if not p.name.endswith(("_backup.c", "_driver.c")))
     for src in sources:
         for lineno, line in enumerate(_strip_c_comments(src.read_text()).splitlines(), 1):
             if _ALLOC_CALL.search(line):
@@ -255,12 +280,16 @@ def c_allocations(directory: Path, library: Path) -> dict[str, Any]:
     imports: list[str] | None = None
     nm = shutil.which("nm")
     if nm is not None:
-        proc = subprocess.run([nm, "-D", "--undefined-only", str(library)], capture_output=True, text=True)
+        step_only = directory / "step_path_only.so.tmp"
+        compile_sources(sources, step_only, ("-DSDHL_NO_BACKUP",))
+        proc = subprocess.run([nm, "-D", "--undefined-only", str(step_only)], capture_output=True, text=True)
+        step_only.unlink()
         if proc.returncode == 0:
             names = {ln.split()[-1].split("@")[0] for ln in proc.stdout.splitlines() if ln.strip()}
             imports = sorted(names & set(_ALLOC_SYMBOLS))
     return {"sources": [s.name for s in sources], "calls": calls, "library_imports": imports,
-            "none": not calls and not imports}
+            "none": not calls and not imports,
+            "backup_path": "allocates (DAQP's workspace); taken only when the interior-point method fails"}
 
 
 def workspace_bytes(config: SdhlConfig, library: Path) -> int:
@@ -402,6 +431,26 @@ def print_table(report: dict[str, Any]) -> None:
                       f"{p['timed']}{flag}")
 
 
+def print_compiled_peers(compiled: dict[str, Any]) -> None:
+    if not compiled.get("results"):
+        return
+    print(f"compiled peers on our condensed QP, {compiled['states']} states x {compiled['repeat']} (QP time alone, "
+          f"each by its own clock; ratio = peer / ours):")
+    print(f"{'nodes':>6} {'solver':<10} {'median':>8} {'p99':>9} {'ratio':>6} {'iters':>6} {'fail':>5} "
+          f"{'max|du0|':>9} {'obj gap':>9}")
+    for e in compiled["results"]:
+        for name in ("ours", *compiled["names"]):
+            p = e.get(name)
+            if p is None:
+                continue
+            if "unavailable" in p:
+                print(f"{e['nodes']:>6} {name:<10} {p['unavailable']}")
+                continue
+            print(f"{e['nodes']:>6} {name:<10} {p['qp_median_us']:>8.1f} {p['qp_p99_us']:>9.1f} "
+                  f"{p['ratio_to_ours']:>6.2f} {p['iterations_median']:>6.0f} {p['failures']:>5d} "
+                  f"{p['max_u0_difference']:>9.1e} {p['max_objective_gap']:>9.1e}")
+
+
 def plot(report: dict[str, Any], path: Path) -> None:
     import matplotlib
 
@@ -512,9 +561,24 @@ def run(args: argparse.Namespace) -> int:
     peers = run_peers(args, configs, controllers, stream, peer_nodes, tqdm) if peer_nodes else \
         {"names": [], "nodes": [], "states": 0, "results": []}
 
+    compiled: dict[str, Any] = {"names": list(args.compiled_peers), "states": 0, "results": []}
+    if args.compiled_peers:
+        from codegen.compiled_peers import run_compiled_peers
+
+        sample = list(stream.subset(args.compiled_states))
+        compiled["states"] = len(sample)
+        compiled["repeat"] = args.peer_repeat
+        with tqdm(total=len(configs) * len(sample), desc="compiled peers", unit="state", file=sys.stderr,
+                  disable=None, leave=False) as bar:
+            for n in configs:
+                run_c = run_compiled_peers(controllers[n], sample, args.compiled_peers, repeat=args.peer_repeat,
+                                           progress=lambda: bar.update(1))
+                compiled["results"].append(run_c.summary())
+
     report: dict[str, Any] = {
         "results": results,
         "peers": peers,
+        "compiled_peers": compiled,
         "controller": base.controller,
         "repeat": args.repeat,
         "stream": {"states": len(states), "scenarios": [sc.name for sc in stream.scenarios],
@@ -541,6 +605,7 @@ def run(args: argparse.Namespace) -> int:
         print_json(report)
     else:
         print_table(report)
+        print_compiled_peers(report["compiled_peers"])
         if args.plot is not None:
             print(f"plot: {args.plot}")
     failed = sum(r["failed_steps"] for r in results)
