@@ -10,7 +10,7 @@ Frame IDs (11 bit; follower k = 1..8; the DBC's global comment says the same)::
     LeaderState         0x100       LeaderRadar 0x101, LeaderPosition 0x102
     EgoSensors_k        0x110 + k   EgoRangeRate_k   0x120 + k
     VehicleState_k      0x130 + k   VehiclePosition_k 0x140 + k   VehiclePlan_k 0x150 + k
-    ControllerStatus_k  0x160 + k
+    ControllerStatus_k  0x160 + k   NodeHeartbeat_k  0x170 + k   (the controller process's heartbeat)
 
 E2E data ID of every message: ``0x4000 + frame ID`` (DBC attribute ``E2EDataID``).
 
@@ -43,6 +43,7 @@ from .codec import (
 from .e2e import COUNTER_MODULO, COUNTER_REJECT_REASONS, CounterMonitor, crc16_ccitt_false, e2e_crc
 from .messages import (
     FOLLOWER_MESSAGE_TYPES,
+    HEARTBEAT_COUNT_MAX,
     LEADER_MESSAGE_TYPES,
     MAX_FOLLOWERS,
     MESSAGE_TYPES,
@@ -56,7 +57,9 @@ from .messages import (
     LeaderRadar,
     LeaderState,
     Mode,
+    NodeHeartbeat,
     PlatoonMessage,
+    SolverStatus,
     VehiclePlan,
     VehiclePosition,
     VehicleState,
@@ -69,6 +72,7 @@ __all__ = [
     "DECODE_REJECT_REASONS",
     "FOLLOWER_MESSAGE_TYPES",
     "FRAME_LENGTH",
+    "HEARTBEAT_COUNT_MAX",
     "LEADER_MESSAGE_TYPES",
     "MAX_FOLLOWERS",
     "MESSAGE_TYPES",
@@ -87,7 +91,9 @@ __all__ = [
     "LeaderRadar",
     "LeaderState",
     "Mode",
+    "NodeHeartbeat",
     "PlatoonMessage",
+    "SolverStatus",
     "VehiclePlan",
     "VehiclePosition",
     "VehicleState",

@@ -46,7 +46,9 @@ from .messages import (
     LeaderRadar,
     LeaderState,
     Mode,
+    NodeHeartbeat,
     PlatoonMessage,
+    SolverStatus,
     VehiclePlan,
     VehiclePosition,
     VehicleState,
@@ -137,6 +139,12 @@ def _pack_status(msg: ControllerStatus) -> SignalValues:
     return values
 
 
+def _pack_heartbeat(msg: NodeHeartbeat) -> SignalValues:
+    return {"Mode": msg.mode, "SolverStatus": msg.solver_status, "DeadlineMisses": msg.deadline_misses,
+            "RejectedFrames": msg.rejected_frames, "BusErrors": msg.bus_errors,
+            "RealtimeScheduling": 1 if msg.realtime else 0, "MemoryLocked": 1 if msg.memory_locked else 0}
+
+
 def _unpack_leader_state(index: int | None, v: Mapping[str, float]) -> LeaderState:
     return LeaderState(speed=v["Speed"], accel=v["Accel"])
 
@@ -183,6 +191,13 @@ def _unpack_status(index: int, v: Mapping[str, float]) -> ControllerStatus:
     return ControllerStatus(index=index, mode=Mode(v["Mode"]), faults=faults, solve_time_us=int(v["SolveTime"]))
 
 
+def _unpack_heartbeat(index: int, v: Mapping[str, float]) -> NodeHeartbeat:
+    return NodeHeartbeat(index=index, mode=Mode(v["Mode"]), solver_status=SolverStatus(v["SolverStatus"]),
+                         deadline_misses=int(v["DeadlineMisses"]), rejected_frames=int(v["RejectedFrames"]),
+                         bus_errors=int(v["BusErrors"]), realtime=bool(v["RealtimeScheduling"]),
+                         memory_locked=bool(v["MemoryLocked"]))
+
+
 @dataclass(frozen=True)
 class _Kind:
     """How one message type maps to the DBC: its base name, and its signal packing."""
@@ -205,6 +220,7 @@ _KINDS: dict[type, _Kind] = {
     EgoRangeRate: _Kind("EgoRangeRate", True, _pack_range_rate, _unpack_range_rate),
     AccelCommand: _Kind("AccelCommand", True, _pack_command, _unpack_command),
     ControllerStatus: _Kind("ControllerStatus", True, _pack_status, _unpack_status),
+    NodeHeartbeat: _Kind("NodeHeartbeat", True, _pack_heartbeat, _unpack_heartbeat),
 }
 
 

@@ -40,6 +40,17 @@ class Fault(enum.IntFlag):
     """At least one received frame was rejected since the previous status."""
 
 
+class SolverStatus(enum.IntEnum):
+    """What the last control step's solver did (DBC value table of ``NodeHeartbeat.SolverStatus``)."""
+
+    OK = 0
+    """The compiled step ran and its plan was applied (or is being returned to)."""
+    FAILED = 1
+    """The step ran and failed, was too slow, or returned an unusable plan (``Fault.SOLVER_FAULT``)."""
+    NOT_RUN = 2
+    """No solve this step: a fallback mode (ACC or STOP) that does not need one."""
+
+
 @dataclass(frozen=True, slots=True)
 class LeaderState:
     """Human-driven leader: speed [m/s], 0..80 at 0.01; acceleration [m/s^2], -20..20 at 0.01."""
@@ -133,14 +144,36 @@ class ControllerStatus:
     solve_time_us: int
 
 
+HEARTBEAT_COUNT_MAX = 4095
+"""The heartbeat's counters are 12 bits: a sender saturates them there (``encode`` rejects anything larger)."""
+
+
+@dataclass(frozen=True, slots=True)
+class NodeHeartbeat:
+    """Controller process of follower ``index``, once per period: its mode, what the solver did, whether it got
+    real-time scheduling and locked memory, and its running counts (each 0..``HEARTBEAT_COUNT_MAX``,
+    saturating): periods whose command was late, frames it rejected, bus errors (failed sends or receives,
+    interface down) since it started."""
+
+    index: int
+    mode: Mode
+    solver_status: SolverStatus
+    deadline_misses: int
+    rejected_frames: int
+    bus_errors: int
+    realtime: bool = False
+    memory_locked: bool = False
+
+
 PlatoonMessage: TypeAlias = (
     LeaderState | LeaderPosition | LeaderRadar | VehicleState | VehiclePosition | VehiclePlan
-    | EgoSensors | EgoRangeRate | AccelCommand | ControllerStatus
+    | EgoSensors | EgoRangeRate | AccelCommand | ControllerStatus | NodeHeartbeat
 )
 """Any message ``encode`` accepts and ``decode`` returns."""
 
 LEADER_MESSAGE_TYPES: tuple[type, ...] = (LeaderState, LeaderPosition, LeaderRadar)
 FOLLOWER_MESSAGE_TYPES: tuple[type, ...] = (
     VehicleState, VehiclePosition, VehiclePlan, EgoSensors, EgoRangeRate, AccelCommand, ControllerStatus,
+    NodeHeartbeat,
 )
 MESSAGE_TYPES: tuple[type, ...] = LEADER_MESSAGE_TYPES + FOLLOWER_MESSAGE_TYPES

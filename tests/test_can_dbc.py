@@ -34,6 +34,8 @@ from can_dbc import (
     LeaderRadar,
     LeaderState,
     Mode,
+    NodeHeartbeat,
+    SolverStatus,
     VehiclePlan,
     VehiclePosition,
     VehicleState,
@@ -57,7 +59,11 @@ FIELD_SIGNALS: dict[type, dict[str, str]] = {
     EgoRangeRate: {"radar_range_rate": "RadarRangeRate"},
     AccelCommand: {"accel": "AccelDesired", "mode": "Mode"},
     ControllerStatus: {"mode": "Mode", "solve_time_us": "SolveTime"},
+    NodeHeartbeat: {"mode": "Mode", "solver_status": "SolverStatus", "deadline_misses": "DeadlineMisses",
+                    "rejected_frames": "RejectedFrames", "bus_errors": "BusErrors",
+                    "realtime": "RealtimeScheduling", "memory_locked": "MemoryLocked"},
 }
+NOT_NUMERIC = ("mode", "solver_status", "realtime", "memory_locked")  # enums and flags, not range-spoilable
 FAULT_SIGNALS = {
     Fault.LEADER_LOST: "FaultLeaderLost", Fault.PREDECESSOR_LOST: "FaultPredecessorLost",
     Fault.EGO_LOST: "FaultEgoLost", Fault.SOLVER_FAULT: "FaultSolver", Fault.DEADLINE_MISS: "FaultDeadlineMiss",
@@ -65,7 +71,7 @@ FAULT_SIGNALS = {
 }
 ID_BASES = {
     AccelCommand: 0x0A0, EgoSensors: 0x110, EgoRangeRate: 0x120, VehicleState: 0x130, VehiclePosition: 0x140,
-    VehiclePlan: 0x150, ControllerStatus: 0x160,
+    VehiclePlan: 0x150, ControllerStatus: 0x160, NodeHeartbeat: 0x170,
 }
 LEADER_IDS = {LeaderState: 0x100, LeaderRadar: 0x101, LeaderPosition: 0x102}
 DATA_ID_TAG = 0x4000
@@ -144,6 +150,9 @@ MESSAGES: dict[type, st.SearchStrategy] = {
     AccelCommand: st.builds(AccelCommand, index=index, accel=in_range(AccelCommand, "AccelDesired"), mode=modes),
     ControllerStatus: st.builds(ControllerStatus, index=index, mode=modes, faults=faults,
                                 solve_time_us=st.integers(0, int(signal(ControllerStatus, "SolveTime").maximum))),
+    NodeHeartbeat: st.builds(NodeHeartbeat, index=index, mode=modes, solver_status=st.sampled_from(list(SolverStatus)),
+                             deadline_misses=st.integers(0, 4095), rejected_frames=st.integers(0, 4095),
+                             bus_errors=st.integers(0, 4095), realtime=st.booleans(), memory_locked=st.booleans()),
 }
 any_message = st.one_of(*MESSAGES.values())
 counters = st.integers(0, 15)
@@ -334,6 +343,8 @@ def frame_with(msg_type: type, index: int | None, raw: dict[str, int]) -> can.Me
     (EgoRangeRate, 5, {"RadarRangeRate": -4001}),
     (AccelCommand, 1, {"AccelDesired": 1001}),
     (ControllerStatus, 7, {"SolveTime": 1_000_001}),
+    (NodeHeartbeat, 2, {"SolverStatus": 3}),
+    (NodeHeartbeat, 5, {"Mode": 3}),
 ])
 def test_decode_range_checks_raw_values(msg_type: type, index: int | None, raw: dict[str, int]) -> None:
     with pytest.raises(FrameError) as info:
@@ -372,7 +383,7 @@ def set_field_strategy(msg_type: type) -> st.SearchStrategy:
                "inf": math.inf, "-inf": -math.inf}[how]
         return replace(msg, **{field: bad})
 
-    numeric = [f for f in FIELD_SIGNALS[msg_type] if f != "mode"]
+    numeric = [f for f in FIELD_SIGNALS[msg_type] if f not in NOT_NUMERIC]
     return st.builds(spoil, MESSAGES[msg_type], st.sampled_from(numeric),
                      st.sampled_from(["above", "below", "nan", "inf", "-inf"]))
 
@@ -403,6 +414,24 @@ def test_encode_rejects_out_of_range_values(msg, counter: int) -> None:
 def test_encode_rejects_bad_messages(make: Callable[[], can.Message]) -> None:
     with pytest.raises(FrameError) as info:
         make()
+    assert info.value.reason == "out_of_range"
+
+
+def test_heartbeat_known_bits_and_cantools_names() -> None:
+    # Worked out by hand: mode STOP (2) at bit 20, solver FAILED (1) at 24, realtime at 26, 17 misses at 28,
+    # 300 rejections at 40, 4095 bus errors at 52.
+    frame = encode(NodeHeartbeat(index=2, mode=Mode.STOP, solver_status=SolverStatus.FAILED, deadline_misses=17,
+                                 rejected_frames=300, bus_errors=4095, realtime=True, memory_locked=False), 9)
+    word = (9 << 16) | (2 << 20) | (1 << 24) | (1 << 26) | (17 << 28) | (300 << 40) | (4095 << 52)
+    assert frame.arbitration_id == 0x172
+    assert bytes(frame.data[2:]) == word.to_bytes(8, "little")[2:]
+    named = DB.decode_message(0x172, frame.data)  # cantools alone gives the value tables' names
+    assert (named["Mode"], named["SolverStatus"]) == ("STOP", "FAILED")
+    assert dict(signal(NodeHeartbeat, "SolverStatus").choices) == {int(s): s.name for s in SolverStatus}
+    # a sender must saturate its counts: one past the 12-bit maximum is refused, not wrapped
+    with pytest.raises(FrameError) as info:
+        encode(NodeHeartbeat(index=1, mode=Mode.SDHL, solver_status=SolverStatus.OK, deadline_misses=4096,
+                             rejected_frames=0, bus_errors=0), 0)
     assert info.value.reason == "out_of_range"
 
 
