@@ -19,7 +19,8 @@ from string import Template
 
 import numpy as np
 
-from sdhl_runtime.config import GENERATOR_VERSION, SdhlConfig, spec_hash
+from sdhl_runtime.config import BRANCHINGS, GENERATOR_VERSION, MODELS, SdhlConfig, spec_hash
+from sdhl_runtime.driver_model import gauss_hermite
 from sdhl_runtime.errors import InternalError
 
 from .model import GAP_ERR_PRED, LinearModel
@@ -56,7 +57,13 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         prefix=prefix,
         horizon=N,
         n_max=config.n_nodes,
-        intervals=d.intervals,
+        branches=d.n_branches,
+        model_id=MODELS.index(d.model),
+        branching_id=BRANCHINGS.index(d.branching),
+        lam=repr(d.lam),
+        tau_r=repr(d.tau_r),
+        gh_z=_c_list(gauss_hermite(d.n_branches)[0]),
+        gh_w=_c_list(gauss_hermite(d.n_branches)[1]),
         baseline=1 if config.controller == "baseline" else 0,
         dt=repr(v.dt),
         a_min=repr(v.a_min),

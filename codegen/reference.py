@@ -108,7 +108,7 @@ def build_tree(config: SdhlConfig, s: ControllerInput) -> ReferenceTree:
             t.child_probs.append([])
             return
         probs, values = branch_distribution(config.driver, t.v_leader[node], t.radar_gap[node], veh.dt,
-                                            veh.a_min, veh.a_max)
+                                            veh.a_min, veh.a_max, t.a_leader[node], v_hv - t.v_leader[node])
         t.child_probs.append(probs)
         for p, a in zip(probs, values):
             pi = t.prob[node] * p

@@ -31,7 +31,9 @@
 #define NX 5
 #define N_H $horizon            /* horizon N */
 #define NMAX $n_max             /* nodes including the root */
-#define M_INT $intervals        /* acceleration intervals per branching */
+#define M_INT $branches         /* children per branching: intervals (paper) or Gauss-Hermite points */
+#define MODEL $model_id           /* leader model: 0 paper OVM (eq. 11), 1 FVDM, 2 FVDM with persistence (OU) */
+#define BRANCHING $branching_id   /* 0 the paper's intervals (eq. 13-14), 1 Gauss-Hermite points */
 #define NCAND (1 + M_INT * NMAX)
 #define BASELINE $baseline      /* 1: single deterministic branch, no hinge (HL-CACC) */
 
@@ -43,6 +45,11 @@ static const double BETA = $beta;
 static const double SC = $s_c;
 static const double ALPHA = $alpha;
 static const double SIGMA0 = $sigma0;
+static const double LAMBDA = $lam;   /* relative-speed gain (FVDM) */
+static const double TAU_R = $tau_r;  /* acceleration relaxation time (OU) */
+/* Gauss-Hermite points and weights of the standard normal (sum of weights 1) */
+static const double GH_Z[M_INT] = {$gh_z};
+static const double GH_W[M_INT] = {$gh_w};
 static const double QW[NX] = {$Q};
 static const double E_HINGE = $e;
 static const double M_HINGE = $M;
@@ -87,7 +94,7 @@ typedef struct {
     int n_nodes, depth_max;
     int parent[NMAX], depth[NMAX], n_children[NMAX];
     double prob[NMAX], p_branch[NMAX], a_leader[NMAX], a_pred[NMAX], v_leader[NMAX], radar_gap[NMAX];
-    double free_resp[NMAX][NX], x0[NX];
+    double free_resp[NMAX][NX], x0[NX], v_hv;
     /* the distribution of each node's children (eq. 13-14): moments, and the upper tails of the interior
      * edges 1..m-1 (the outer two are computed only when an end interval is added, see cand_value) */
     double kid_mean[NMAX], kid_sd[NMAX], kid_tail[NMAX][M_INT + 1];
@@ -178,6 +185,13 @@ static double truncated_mean(double mean, double sd, int i, double tail_lo, doub
  * same numbers by the same operations, but the means only for the branches it adds (push_children, cand_value). */
 void ${prefix}_discretise(double mean, double sd, double *prob, double *value) {
     int i;
+    if (BRANCHING == 1) {
+        for (i = 0; i < M_INT; ++i) {
+            prob[i] = sd <= SIGMA_FLOOR ? (i == (M_INT - 1) / 2 ? 1.0 : 0.0) : GH_W[i];
+            value[i] = clampd(sd <= SIGMA_FLOOR ? mean : mean + sd * GH_Z[i], AMIN, AMAX);
+        }
+        return;
+    }
     if (sd <= SIGMA_FLOOR) {
         degenerate_probs(mean, prob);
         for (i = 0; i < M_INT; ++i) value[i] = clampd(mean, edge(i), edge(i + 1));
@@ -254,12 +268,18 @@ static void push_children(ws_t *w, int node) {
         }
         vop = w->kid_vop[par];
     }
-    /* eq. 11: the same operations as branch_moments of the reference */
+    /* eq. 11 and its relatives: the same operations as branch_moments of the reference */
     mean = BETA * (vop - w->v_leader[node]);
+    if (MODEL != 0) {
+        mean = clampd(mean + LAMBDA * (w->v_hv - w->v_leader[node]), AMIN, AMAX);
+        if (MODEL == 2) mean = w->a_leader[node] + DT / TAU_R * (mean - w->a_leader[node]);
+    }
     sd = SIGMA0 * sqrt((w->v_leader[node] > 0.0 ? w->v_leader[node] : 0.0) * DT);
     w->kid_mean[node] = mean;
     w->kid_sd[node] = sd;
-    if (sd <= SIGMA_FLOOR) {
+    if (BRANCHING == 1) {
+        for (i = 0; i < M_INT; ++i) p[i] = sd <= SIGMA_FLOOR ? (i == (M_INT - 1) / 2 ? 1.0 : 0.0) : GH_W[i];
+    } else if (sd <= SIGMA_FLOOR) {
         degenerate_probs(mean, p);
     } else {
         double *tail = w->kid_tail[node];
@@ -287,6 +307,7 @@ static void push_children(ws_t *w, int node) {
 static double cand_value(const ws_t *w, int c) {
     int par = w->cand_parent[c], i = w->cand_int[c];
     double mean = w->kid_mean[par], sd = w->kid_sd[par], tail_lo, tail_hi;
+    if (BRANCHING == 1) return clampd(sd <= SIGMA_FLOOR ? mean : mean + sd * GH_Z[i], AMIN, AMAX);
     if (sd <= SIGMA_FLOOR) return clampd(mean, edge(i), edge(i + 1));
     tail_lo = i == 0 ? upper_tail((edge(0) - mean) / sd) : w->kid_tail[par][i];
     tail_hi = i == M_INT - 1 ? upper_tail((edge(M_INT) - mean) / sd) : w->kid_tail[par][i + 1];
@@ -331,6 +352,7 @@ static void grow_tree(ws_t *w, const double *in) {
     const double v_hv = in[IN_VL] + in[IN_RANGE_RATE];
     const int first = (int)in[IN_FOLLOWER] == 1;
     int k;
+    w->v_hv = v_hv;
     w->n_nodes = 1;
     w->depth_max = 0;
     w->parent[0] = -1;

@@ -70,16 +70,31 @@ def _check_int(name: str, value: Any, lo: int, hi: int) -> int:
     return value
 
 
+# Leader models (sdhl_runtime.driver_model has the equations): the paper's stochastic OVM (eq. 11); a full
+# velocity difference model (FVDM: OVM plus a relative-speed term); and the FVDM target reached through
+# acceleration persistence (an Ornstein-Uhlenbeck / AR(1) relaxation with time constant tau_r).
+MODELS = ("paper", "fvdm", "ou_fvdm")
+# Branching of the tree: the paper's fixed intervals over [a_min, a_max] (eq. 13-14), or Gauss-Hermite points of
+# the predictive distribution itself (each branch carrying its quadrature weight), which stays informative at any
+# noise level.
+BRANCHINGS = ("paper", "gauss_hermite")
+
+
 @dataclass(frozen=True)
 class DriverModel:
-    """Stochastic optimal-velocity model of the human leader (eq. 11-14, Table 2)."""
+    """Stochastic model of the human leader: the paper's OVM (eq. 11-14, Table 2) and its relatives."""
 
     v0: float = 19.65  # m/s, free-flow speed scale of the optimal-velocity function
     beta: float = 1.92  # 1/s, sensitivity
     s_c: float = 5.38  # m, gap scale
     alpha: float = 2.66  # -, shape
     sigma0: float = 0.30  # sqrt(m)/s, noise intensity: a = ... + sigma0 * sqrt(v) * dW
-    intervals: int = 7  # m in eq. 13: number of acceleration intervals per branching
+    intervals: int = 7  # m in eq. 13: number of acceleration intervals per branching ("paper" branching)
+    model: str = "paper"  # one of MODELS
+    lam: float = 0.0  # 1/s, gain on the relative speed to the vehicle ahead (fvdm, ou_fvdm)
+    tau_r: float = 1.0  # s, relaxation time of the acceleration towards its target (ou_fvdm)
+    branching: str = "paper"  # one of BRANCHINGS
+    branches: int = 3  # Gauss-Hermite points per branching ("gauss_hermite")
 
     def __post_init__(self) -> None:
         positive_number("driver.v0", self.v0)
@@ -90,6 +105,18 @@ class DriverModel:
         if sigma0 < 0:
             raise ConfigError("driver.sigma0", f"must be >= 0, got {sigma0}")
         _check_int("driver.intervals", self.intervals, 1, 64)
+        if self.model not in MODELS:
+            raise ConfigError("driver.model", f"must be one of {', '.join(MODELS)}, got {self.model!r}")
+        non_negative_number("driver.lam", self.lam)
+        positive_number("driver.tau_r", self.tau_r)
+        if self.branching not in BRANCHINGS:
+            raise ConfigError("driver.branching", f"must be one of {', '.join(BRANCHINGS)}, got {self.branching!r}")
+        _check_int("driver.branches", self.branches, 1, 9)
+
+    @property
+    def n_branches(self) -> int:
+        """Children per branching: the intervals of the paper, or the Gauss-Hermite points."""
+        return self.intervals if self.branching == "paper" else self.branches
 
 
 @dataclass(frozen=True)
@@ -221,6 +248,11 @@ class SdhlConfig:
                 "alpha": d.alpha,
                 "sigma0": d.sigma0,
                 "intervals": d.intervals,
+                "model": d.model,
+                "lam": d.lam,
+                "tau_r": d.tau_r,
+                "branching": d.branching,
+                "branches": d.branches,
             },
         }
 
@@ -232,7 +264,7 @@ def spec_hash(config: SdhlConfig) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-_DRIVER_FIELDS = ("v0", "beta", "s_c", "alpha", "sigma0", "intervals")
+_DRIVER_FIELDS = tuple(f.name for f in dataclasses.fields(DriverModel))
 
 
 def driver_from_mapping(data: Mapping[str, Any], base: DriverModel | None = None, where: str = "driver") -> DriverModel:
@@ -246,10 +278,19 @@ def driver_from_mapping(data: Mapping[str, Any], base: DriverModel | None = None
     return dataclasses.replace(base, **dict(data))
 
 
+# The driver parameters shipped with the package, fitted on ../shared/data (provenance and scores inside; the
+# command that made it is in docs/calibration.md).
+CALIBRATED_PARAMS = Path(__file__).with_name("params") / "calibrated.json"
+PARAMS_NAMES = ("paper", "calibrated")
+
+
 def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> SdhlConfig:
-    """Apply a ``params.json`` from ``sdhl calibrate`` (``{"driver": {...}, ...}``) to a configuration."""
+    """Apply a ``params.json`` from ``sdhl calibrate`` (``{"driver": {...}, ...}``) to a configuration. Two names
+    are accepted as well: ``paper`` (Table 2, the default) and ``calibrated`` (:data:`CALIBRATED_PARAMS`)."""
     config = config or SdhlConfig()
-    path = Path(path)
+    if str(path) == "paper":
+        return dataclasses.replace(config, driver=DriverModel())
+    path = CALIBRATED_PARAMS if str(path) == "calibrated" else Path(path)
     try:
         data = json.loads(path.read_text())
     except FileNotFoundError:

@@ -88,23 +88,55 @@ def discretise(mean: float, std: float, a_min: float, a_max: float, m: int) -> t
     return probs, values
 
 
-def branch_moments(model: DriverModel, v: float, s: float, dt: float) -> tuple[float, float]:
-    """Mean and standard deviation of the leader's next acceleration from state (v, s), scalar.
+def branch_moments(model: DriverModel, v: float, s: float, dt: float, a: float = 0.0, dv: float = 0.0,
+                   a_min: float = -math.inf, a_max: float = math.inf) -> tuple[float, float]:
+    """Mean and standard deviation of the leader's next acceleration, scalar, from its speed ``v``, radar gap
+    ``s``, current acceleration ``a`` and the speed of the vehicle ahead relative to it, ``dv = v_HV - v``:
 
-    Written with ``math`` (the C library) in the same order of operations as the generated C, so the
-    reference tree and the compiled one see bit-identical branch probabilities.
+    * ``paper`` (eq. 11): ``beta (v_op(s) - v)``;
+    * ``fvdm``: the target ``a* = clip(beta (v_op(s) - v) + lam dv, a_min, a_max)``;
+    * ``ou_fvdm``: ``a + dt / tau_r (a* - a)``, the acceleration relaxing towards the target (AR(1)), the noise
+      acting on that relaxation.
+
+    The spread is ``sigma0 sqrt(v dt)`` for every model (no diffusion at standstill). Written with ``math`` (the C
+    library) in the same order of operations as the generated C, so the reference tree and the compiled one see
+    bit-identical branch probabilities.
     """
     v_op = model.v0 / 2.0 * (math.tanh(s / model.s_c - model.alpha) + math.tanh(model.alpha))
     mean = model.beta * (v_op - v)
+    if model.model != "paper":
+        mean = min(max(mean + model.lam * dv, a_min), a_max)
+        if model.model == "ou_fvdm":
+            mean = a + dt / model.tau_r * (mean - a)
     std = model.sigma0 * math.sqrt(max(v, 0.0) * dt)
     return mean, std
 
 
+def gauss_hermite(m: int) -> tuple[list[float], list[float]]:
+    """Standard-normal Gauss-Hermite points and weights (sum 1): E f(Z) ~ sum_i w_i f(z_i), exact for polynomials
+    of degree up to 2m - 1."""
+    x, w = np.polynomial.hermite.hermgauss(m)
+    return [float(v) for v in x * math.sqrt(2.0)], [float(v) for v in w / math.sqrt(math.pi)]
+
+
+def quadrature_branches(mean: float, std: float, a_min: float, a_max: float, m: int) -> tuple[list[float],
+                                                                                                  list[float]]:
+    """``gauss_hermite`` branching: the m Gauss-Hermite points of N(mean, std^2), clipped to [a_min, a_max], each
+    with its weight; at standstill (std at the floor) one branch at the (clipped) mean."""
+    if std <= SIGMA_FLOOR:
+        centre = (m - 1) // 2
+        return [1.0 if i == centre else 0.0 for i in range(m)], [min(max(mean, a_min), a_max)] * m
+    z, w = gauss_hermite(m)
+    return list(w), [min(max(mean + std * zi, a_min), a_max) for zi in z]
+
+
 def branch_distribution(
-    model: DriverModel, v: float, s: float, dt: float, a_min: float, a_max: float
+    model: DriverModel, v: float, s: float, dt: float, a_min: float, a_max: float, a: float = 0.0, dv: float = 0.0
 ) -> tuple[list[float], list[float]]:
-    """The ``m`` branches of the leader's next acceleration from state (v, s)."""
-    mean, std = branch_moments(model, v, s, dt)
+    """The branches of the leader's next acceleration from state (v, s, a, dv): probabilities and values."""
+    mean, std = branch_moments(model, v, s, dt, a, dv, a_min, a_max)
+    if model.branching == "gauss_hermite":
+        return quadrature_branches(mean, std, a_min, a_max, model.branches)
     return discretise(mean, std, a_min, a_max, model.intervals)
 
 

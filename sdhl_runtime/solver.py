@@ -239,7 +239,7 @@ class Controller:
 
     def discretise(self, mean: float, std: float) -> tuple[list[float], list[float]]:
         """The compiled interval discretisation (eq. 13-14), for checking against the reference."""
-        m = self.config.driver.intervals
+        m = self.config.driver.n_branches
         p = (ctypes.c_double * m)()
         a = (ctypes.c_double * m)()
         self._discretise_fn(mean, std, ctypes.addressof(p), ctypes.addressof(a))

@@ -390,3 +390,38 @@ def test_backup_qp_solver_takes_over_when_the_ipm_fails():
     # the like-for-like peer entry point: the last QP solved by DAQP alone, timed in C
     status, iterations, qp_us, U = ctrl.solve_backup()
     assert status == "ok" and iterations > 0 and qp_us > 0 and len(U) == ctrl.step(s).depth
+
+
+@pytest.mark.parametrize("driver", [
+    {"model": "fvdm", "lam": 0.5},
+    {"model": "ou_fvdm", "lam": 0.4, "tau_r": 1.5, "sigma0": 1.0},
+    {"model": "ou_fvdm", "lam": 0.4, "tau_r": 1.5, "sigma0": 4.0, "branching": "gauss_hermite", "branches": 3},
+    {"branching": "gauss_hermite", "branches": 5, "sigma0": 2.0},
+])
+def test_leader_models_and_quadrature_branching_match_the_reference(driver):
+    """Every leader model and branching of the params: the compiled tree equals the reference's node for node,
+    and the step equals Clarabel on the reference QP."""
+    config = SDHL.with_driver(**driver)
+    ctrl = controller(config)
+    for s in [*STATES[:60], *_kink_sweep(30, seed=3)]:
+        r = ctrl.step(s)
+        assert r.ok, r.status
+        tree, ref = ctrl.tree(), build_tree(config, s)
+        for name in ("parent", "depth", "prob", "a_leader", "v_leader", "radar_gap"):
+            np.testing.assert_allclose(tree[name], getattr(ref, name), rtol=1e-12, atol=1e-12, err_msg=name)
+        sol = solve_reference(node_qp(config, s))
+        assert abs(r.u0 - sol.U[0]) <= 1e-5
+
+
+def test_gauss_hermite_branches_carry_the_predictive_moments():
+    """Quadrature branching: weights sum to one and reproduce the predictive mean and variance (unclipped)."""
+    from sdhl_runtime.driver_model import quadrature_branches
+
+    for m in (2, 3, 5):
+        p, a = quadrature_branches(0.4, 0.7, -50.0, 50.0, m)
+        assert sum(p) == pytest.approx(1.0, abs=1e-14)
+        mean = sum(pi * ai for pi, ai in zip(p, a))
+        assert mean == pytest.approx(0.4, abs=1e-12)
+        assert sum(pi * (ai - mean) ** 2 for pi, ai in zip(p, a)) == pytest.approx(0.49, rel=1e-12)
+    p, a = quadrature_branches(0.4, 0.0, -5.0, 3.0, 3)  # standstill: one branch
+    assert p == [0.0, 1.0, 0.0] and a[1] == 0.4

@@ -21,8 +21,9 @@ def add_build_dir(parser: argparse.ArgumentParser) -> None:
 
 
 def add_driver_params(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--driver-params", type=Path, default=None,
-                        help="params.json from `sdhl calibrate` (its 'driver' object replaces the paper's Table 2)")
+    parser.add_argument("--driver-params", type=Path, default=None, metavar="paper|calibrated|FILE",
+                        help="the leader model: 'paper' (Table 2, the default), 'calibrated' (fitted on the shared "
+                             "recordings, shipped) or a params.json from `sdhl calibrate`")
 
 
 def add_json(parser: argparse.ArgumentParser) -> None:
