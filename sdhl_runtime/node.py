@@ -27,6 +27,22 @@ reaches it; after that the SMPC's command is applied unchanged. ``node.applied``
 
 The status frame carries the mode and the reason as fault flags; every mode change is recorded.
 
+Safety layer (issue 13, :mod:`sdhl_runtime.safety`, on by default; ``safety=False`` switches it off): after the mode
+logic, every command -- SDHL, the return, ACC and STOP alike -- passes :meth:`SafetyLayer.filter` with the radar gap,
+ego speed and acceleration of the latest ``EgoSensors`` frame (its age on the node's clock added to the latency),
+the predecessor's speed from ego speed + radar range rate, its V2V acceleration when fresh, and the last command
+as ``u_prev`` (the largest command sent since that sample was taken, so the bound holds for a sample older than
+one period). A command the layer cannot certify is replaced by the largest certified one, down to the emergency
+capacity ``a_emergency`` (below the comfort bound ``a_min``: only the layer goes there); the command is then rounded
+*down* to the bus's 0.01 m/s^2 step, so the rounding cannot undo the certificate, and the next step's fallback
+shaper starts from it. ``stats.safety_interventions`` counts the steps it changed, by reason in
+``stats.safety_reasons``; ``stats.safety_min_slack`` is the smallest certified slack (m) it saw. Without fresh ego
+sensors (none yet, stale or lost: mode STOP) there is nothing current to certify with: the command passes (the
+controlled stop is the reaction; a layer certifying on a 0.3-1 s old sample would brake at the capacity on every
+sensor dropout at speed) and ``stats.safety_skipped`` counts the step. The layer does not cover a controller that
+hangs (no step, no command: the actuator's own timeout must act) nor an actuator that does not follow
+(docs/safety.md).
+
 Beyond E2E, every frame the node uses passes the physical plausibility checks of
 :mod:`sdhl_runtime.plausibility` (per frame on arrival, before the counter check; across messages once per step,
 before the state is built). A frame that fails one is rejected and counted under a named reason
@@ -41,7 +57,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -68,12 +84,20 @@ from .config import SdhlConfig
 from .errors import ConfigError, FrameError
 from .fallback import AccLaw, Applied, ControlledStop, FallbackShaper, JerkLimit, LeadAccelEstimate
 from .plausibility import ActuatorMonitor, PlausibilityLimits, PlausibilityMonitor, Sample, Track
+from .safety import Reason, SafetyDecision, SafetyLayer, SafetyParams
 from .solver import DEFAULT_BUILD_DIR, Controller, StepResult
 from .state import ControllerInput
 
 _SOLVE_TIME_MAX_US = 1_000_000
 _COMMAND_DECIMALS = 2  # AccelDesired's step in sdhl.dbc is 0.01 m/s^2: what the actuator receives
 _COMMAND_RESOLUTION = 10.0 ** -_COMMAND_DECIMALS
+# m: below this certified slack an accepted command is rounded down too (rounding to nearest can cost ~3 mm)
+_ROUNDING_SLACK = 0.01
+
+
+def _round_down(u: float, floor_value: float) -> float:
+    """``u`` down to the bus's 0.01 m/s^2 step (the 1e-6 absorbs binary residue: 0.57 stays 0.57), >= floor_value."""
+    return max(math.floor(u / _COMMAND_RESOLUTION + 1e-6) * _COMMAND_RESOLUTION, floor_value)
 
 
 @dataclass(frozen=True)
@@ -109,6 +133,12 @@ class NodeStats:
     actuator_alarms: int = 0  # steps in which the actuator monitor saw a lag unlike the model's
     applied: Counter = field(default_factory=Counter)  # steps per Applied value ("sdhl", "acc", "stop", "return")
     shaped_at_ns: list[int] = field(default_factory=list)  # now_ns of each step whose command the jerk limit governed
+    safety_interventions: int = 0  # steps whose command the safety layer changed
+    safety_reasons: Counter = field(default_factory=Counter)  # those steps by Reason value
+    safety_emergency: int = 0  # steps the layer commanded below a_min (reason emergency or unsafe)
+    safety_uncertified: int = 0  # steps whose command the layer could not certify (reason unsafe / invalid input)
+    safety_skipped: int = 0  # steps with the layer on but no usable ego sensors to check with
+    safety_min_slack: float = math.inf  # m: smallest certified slack (worst-case gap minus d0) of an applied command
 
 
 class ControllerNode:
@@ -129,6 +159,7 @@ class ControllerNode:
         cpu_clock: Callable[[], int] = time.perf_counter_ns,
         plausibility: PlausibilityLimits | None = None,
         jerk_limit: JerkLimit | None = None,
+        safety: SafetyParams | bool = True,
     ) -> None:
         if not 1 <= follower_index <= can_dbc.MAX_FOLLOWERS:
             raise FrameError("out_of_range", f"follower_index {follower_index} not in 1..{can_dbc.MAX_FOLLOWERS}")
@@ -154,6 +185,17 @@ class ControllerNode:
             raise ConfigError("jerk_limit", f"must be a JerkLimit (e.g. JerkLimit(jerk=5.0)), got {jerk_limit!r}")
         self.jerk_limit = jerk_limit or JerkLimit()
         vehicle = self.config.vehicle
+        if isinstance(safety, bool):
+            params = SafetyParams.from_config(self.config, dt=self.timing.period_ns / 1e9)
+            self.safety: SafetyLayer | None = SafetyLayer(params) if safety else None
+        elif isinstance(safety, SafetyParams):
+            self.safety = SafetyLayer(safety)
+        else:
+            raise ConfigError("safety", f"must be True, False or a SafetyParams, got {safety!r}")
+        # the emergency capacity the car behind must accept in this node's plan (whether or not this layer is on)
+        self.a_emergency = (self.safety.params if self.safety is not None else SafetyParams()).a_emergency
+        self.last_safety: SafetyDecision | None = None  # the layer's decision of the last step (None: not run)
+        self._sent: deque[tuple[int, float]] = deque(maxlen=self.timing.stale_periods + 2)  # (tick ns, command)
         period_s = self.timing.period_ns / 1e9
         self.fallback = FallbackShaper(self.acc, self.stop, self.jerk_limit, period_s, vehicle.a_min, vehicle.a_max,
                                        resolution=_COMMAND_RESOLUTION)
@@ -185,7 +227,8 @@ class ControllerNode:
         self._lost_groups: set[str] = set()
         vehicle = self.config.vehicle
         self.plausibility = PlausibilityMonitor(self.k, plausibility or PlausibilityLimits(), self.timing.period_ns,
-                                                vehicle.vehicle_length, vehicle.a_min, vehicle.a_max)
+                                                vehicle.vehicle_length, vehicle.a_min, vehicle.a_max,
+                                                plan_a_min=min(self.a_emergency, vehicle.a_min))
         self.actuator_monitor = ActuatorMonitor(vehicle.tau_a, vehicle.dt)
         self._last_counter: dict[int, int] = {}
         self._last_tick_ns: int | None = None
@@ -384,8 +427,11 @@ class ControllerNode:
             faults |= Fault.SOLVER_FAULT
             command = shaper.stop(last, float("nan"))
         command = min(max(command, vmin), vmax)  # a controller never emits a command outside its bounds
+        if self.safety is not None:
+            command, plan = self._safe(command, plan, now_ns, ego)
         self.last_result = result
         self.last_command = command
+        self._sent.append((now_ns, command))
         applied = shaper.applied
         self.stats.applied[applied.value] += 1
         if applied.shaped:
@@ -413,6 +459,62 @@ class ControllerNode:
 
     _plan_fresh = False
     _now_ns = 0
+
+    def _safe(self, command: float, plan: tuple[float, ...], now_ns: int, ego_state: str
+              ) -> tuple[float, tuple[float, ...]]:
+        """The safety layer on ``command`` (in the comfort bounds): the command to send, in [a_emergency, a_max],
+        rounded down to the bus's step, and the plan with its first entry the command actually sent."""
+        layer = self.safety
+        assert layer is not None
+        st = self.stats
+        ego_track = self._latest[(EgoSensors, self.k)]
+        rr_track = self._latest[(EgoRangeRate, self.k)]
+        ego: EgoSensors | None = ego_track.message  # type: ignore[assignment]
+        rr: EgoRangeRate | None = rr_track.message  # type: ignore[assignment]
+        if ego is None or rr is None or ego_track.at_ns is None or rr_track.at_ns is None or ego_state != "fresh":
+            st.safety_skipped += 1
+            self.last_safety = None
+            return command, plan
+        age = max(now_ns - ego_track.at_ns, 0) / 1e9
+        # the range rate's sample may be older than the gap's: the predecessor may have braked meanwhile
+        v_pred_age = max(ego_track.at_ns - rr_track.at_ns, 0) / 1e9
+        a_pred = math.nan
+        key = (LeaderState, None) if self.k == 1 else (VehicleState, self.k - 1)
+        pred_msg = self._latest[key].message
+        if pred_msg is not None and self._age_periods(key, now_ns) < self.timing.stale_periods:
+            a_pred = pred_msg.accel  # type: ignore[attr-defined]
+        # u_prev bounds what the actuator holds from the sample instant on: the command acting then and every later one
+        sampled = ego_track.at_ns
+        u_prev = self.last_command
+        for at, c in reversed(self._sent):
+            if c > u_prev:
+                u_prev = c
+            if at <= sampled:
+                break
+        d = layer.filter(command, ego.radar_gap, ego.speed, ego.accel, ego.speed + rr.radar_range_rate, a_pred,
+                         u_prev=u_prev, age=age, v_pred_age=v_pred_age)
+        self.last_safety = d
+        if not d.intervened:
+            if d.certified and d.slack < st.safety_min_slack:
+                st.safety_min_slack = d.slack
+            if d.slack >= _ROUNDING_SLACK:
+                return command, plan  # rounding to nearest costs < 3 mm of slack (docs/safety.md)
+            command = _round_down(command, layer.params.a_emergency)
+            return command, ((command,) + tuple(plan[1:])) if plan else plan
+        # down to the bus's step (toward braking), never below the capacity: a smaller command is certified too
+        u = min(_round_down(d.u, layer.params.a_emergency), layer.params.a_max)
+        st.safety_interventions += 1
+        st.safety_reasons[d.reason.value] += 1
+        if u < self.config.vehicle.a_min:
+            st.safety_emergency += 1
+        if d.certified:
+            if d.slack < st.safety_min_slack:
+                st.safety_min_slack = d.slack
+        elif d.reason in (Reason.UNSAFE, Reason.INVALID_INPUT):
+            st.safety_uncertified += 1
+        if plan:
+            plan = (u,) + tuple(plan[1:])
+        return u, plan
 
     def _watch_lead(self) -> None:
         """Feed the predecessor-acceleration estimate (ACC's feedforward) once per new range-rate sample."""

@@ -23,8 +23,9 @@ the genuine frame with the same counter is still accepted):
 * a leader radar whose gap change disagrees with the trapezoid of its range rates, or whose range rate changes
   faster than two cars can accelerate apart (``accel_max - accel_min``) -- ``implausible_radar_gap`` /
   ``implausible_range_rate`` (the same range-rate bound applies to ``EgoRangeRate``);
-* a planned acceleration outside the command bounds ``[a_min, a_max]`` (the plan *is* the sender's command
-  sequence, which its controller clips to those bounds) -- ``implausible_plan``.
+* a planned acceleration outside ``[plan_a_min, a_max]`` (the plan *is* the sender's command sequence, which its
+  controller clips to the comfort bounds ``[a_min, a_max]``; its safety layer may brake down to the emergency
+  capacity, ``plan_a_min``, and says so in the plan) -- ``implausible_plan``.
 
 *Across messages*, once per control step on the latest accepted samples (:meth:`PlausibilityMonitor.cross_check`).
 The ego's own sensors are the trust anchor; V2V data is checked against them:
@@ -181,7 +182,7 @@ class PlausibilityMonitor:
     """The checks of one follower's node (``k``): per frame, and across messages once per step."""
 
     def __init__(self, k: int, limits: PlausibilityLimits, period_ns: int, vehicle_length: float,
-                 a_min: float, a_max: float) -> None:
+                 a_min: float, a_max: float, plan_a_min: float | None = None) -> None:
         self.k = k
         self.limits = limits
         self.period_ns = period_ns
@@ -189,6 +190,8 @@ class PlausibilityMonitor:
         self.vehicle_length = vehicle_length
         self.a_min = a_min
         self.a_max = a_max
+        # a follower's safety layer may command (and broadcast) down to its emergency capacity (issue 13)
+        self.plan_a_min = a_min if plan_a_min is None else min(plan_a_min, a_min)
         pred = k - 1
         self.leader_state: Key = (LeaderState, None)
         self.leader_position: Key = (LeaderPosition, None)
@@ -234,7 +237,7 @@ class PlausibilityMonitor:
                 return IMPLAUSIBLE_RANGE_RATE
             return None
         if isinstance(message, VehiclePlan):
-            lo, hi = self.a_min - lim.plan_margin, self.a_max + lim.plan_margin
+            lo, hi = self.plan_a_min - lim.plan_margin, self.a_max + lim.plan_margin
             if any(not lo <= a <= hi for a in message.accels):
                 return IMPLAUSIBLE_PLAN
             return None
