@@ -357,49 +357,20 @@ def _loop_controllers(controller: str, build_dir: str, n: int) -> list[Any]:
     return have[:n]
 
 
-class _RecordedDriver:
-    """The platoon leader of the human grid: a recorded human follower, replayed exactly. The world asks it to
-    ``step(radar_gap)`` like :class:`hil_sim.vehicles.HumanLeader`; it ignores the gap and moves to the next
-    sample: the recorded speed and acceleration, and the position at the recorded gap behind the background HV
-    (so the leader's radar reads the recorded gap, not an integral of GNSS speed that drifts over a long record).
-    """
-
-    __slots__ = ("accel", "accels", "n", "position", "positions", "speed", "speeds")
-
-    def __init__(self, speeds: Sequence[float], accels: Sequence[float], positions: Sequence[float]) -> None:
-        self.speeds = [float(v) for v in speeds]
-        self.accels = [min(max(float(a), -MAX_ABS_ACCEL), MAX_ABS_ACCEL) for a in accels]
-        self.positions = [float(x) for x in positions]
-        self.n = 0
-        self.position = self.positions[0]
-        self.speed = self.speeds[0]
-        self.accel = self.accels[0]
-
-    def step(self, radar_gap: float) -> None:
-        n = self.n = min(self.n + 1, len(self.speeds) - 1)
-        self.position = self.positions[n]
-        self.speed = self.speeds[n]
-        self.accel = self.accels[n]
-
-
-def _world_loop(world: Any, controllers: Sequence[Any], record: Callable[[ControllerInput], None],
-                skip_first: bool = False) -> None:
+def _world_loop(world: Any, controllers: Sequence[Any], record: Callable[[ControllerInput], None]) -> None:
     """:func:`hil_sim.state_stream.run_closed_loop` on a given world (same order, same plan hand-over)."""
     nf = world.n_followers
     plans: list[tuple[float, ...]] = [()] * (nf + 1)
-    first = True
     while not world.done:
         commands: dict[int, float] = {}
         new_plans: list[tuple[float, ...]] = [()] * (nf + 1)
         for k in range(1, nf + 1):
             s = follower_input(world, k, plans[k - 1] if k >= 2 else ())
-            if not (first and skip_first):
-                record(s)
+            record(s)
             r = controllers[k - 1].step(s)
             commands[k] = r.u0
             new_plans[k] = tuple(float(u) for u in r.U[1:1 + PLAN_LENGTH])
         plans = new_plans
-        first = False
         world.step(commands)
 
 
@@ -424,14 +395,10 @@ def _run_job(job: Mapping[str, Any]) -> _Block:
         v_bg, v_l, a_l, gap, dt = (job[k] for k in ("v_leader", "v_follower", "a_follower", "gap", "dt"))
         profile = ReplayProfile(v_bg, dt, name=job["origin"])
         world = World(profile, nf, config=config, leader_gap=float(gap[0]))
-        # The world puts the leader's front bumper at 0 and the background HV's at gap[0] + L: the recorded gap
-        # at sample n puts the leader at gap[0] + distance(t_n) - gap[n].
-        distance = profile.sample(dt, len(v_bg) - 1).distance
-        positions = float(gap[0]) + distance - np.asarray(gap, dtype=float)
-        # The leader is the recorded human follower; the world's first sample still shows its equilibrium start
-        # (the recorded front car's speed), so that sample is not recorded.
-        world.leader = _RecordedDriver(v_l, a_l, positions)
-        _world_loop(world, _loop_controllers(job["controller"], build_dir, nf), states.append, skip_first=True)
+        # The leader is the recorded human follower, replayed exactly (World.use_recorded_leader); its broadcast
+        # acceleration is clipped to the range a controller input accepts.
+        world.use_recorded_leader(v_l, [min(max(float(a), -MAX_ABS_ACCEL), MAX_ABS_ACCEL) for a in a_l], gap)
+        _world_loop(world, _loop_controllers(job["controller"], build_dir, nf), states.append)
     elif kind == "replay":
         from .evaluate import Cell
         from .world import World
@@ -505,8 +472,8 @@ def _stream_jobs(spec: CorpusSpec, build_dir: Path, data_dir: Path | None,
                 n = p.n
                 if spec.human_max_duration is not None:
                     n = min(n, round(spec.human_max_duration / p.dt) + 1)
-                if n < 2 or not p.gap[0] > 0.0:
-                    notes.append(f"human pair {p.pair_id} skipped (too short or starts at gap 0)")
+                if n < 2 or not p.gap[:n].min() > 0.0:
+                    notes.append(f"human pair {p.pair_id} skipped (too short or a recorded gap of 0)")
                     continue
                 for controller in spec.loop_controllers:
                     jobs.append({**base, "kind": "human", "source": f"human_grid:{label}", "controller": controller,

@@ -311,6 +311,34 @@ class World:
             radar_range_rate=self._v[i - 1] - self._v[i],
         )
 
+    def use_recorded_leader(self, speeds: Sequence[float], accels: Sequence[float],
+                             gaps: Sequence[float]) -> RecordedLeader:
+        """Replace the leader by a record: at step ``n`` its speed is ``speeds[n]``, its broadcast acceleration
+        ``accels[n]`` and its position the one that makes its radar gap to the background HV ``gaps[n]`` (so its range
+        rate is the background HV's speed minus ``speeds[n]``). One sample per world step, ``n_steps + 1`` of them.
+
+        Call it on a fresh world (step 0): the initial state and the first history row are redone with the record.
+        """
+        if self._n != 0:
+            raise SimulationError(f"use_recorded_leader: the world is at step {self._n}; call it before stepping")
+        rows = self.n_steps + 1
+        if not len(speeds) == len(accels) == len(gaps) == rows:
+            raise ConfigError("recorded leader", f"need {rows} samples (n_steps + 1) of speed, accel and gap; got "
+                                                 f"{len(speeds)}, {len(accels)}, {len(gaps)}")
+        g = np.asarray(gaps, dtype=float)
+        if not np.all(np.isfinite(g)) or g.min() <= 0.0:
+            bad = int(np.argmax(~np.isfinite(g) | (g <= 0.0)))
+            raise ConfigError("recorded leader gap", f"must be finite and > 0 m; got {g[bad]} at sample {bad}")
+        positions = np.asarray(self._bg_x[:rows], dtype=float) - self.vehicle_length - g
+        leader = RecordedLeader(speeds, accels, positions)
+        self.leader = leader  # type: ignore[assignment]
+        self.initial_leader_gap = float(g[0])
+        self.collisions = []
+        self._in_contact = [False] * self.n_vehicles
+        self._sync_state()
+        self._record()
+        return leader
+
     # -- stepping --------------------------------------------------------------------------------------------
 
     def step(self, commands: Mapping[int, float], modes: Mapping[int, str] | None = None) -> None:
@@ -417,3 +445,40 @@ class World:
             mode=self._hmode[:rows].copy(),
             roles=self._roles,
         )
+
+
+class RecordedLeader:
+    """A platoon leader that replays a record instead of driving the stochastic model.
+
+    The world asks its leader to ``step(radar_gap)`` like :class:`hil_sim.vehicles.HumanLeader`; this one ignores
+    the gap and moves to the next sample: the recorded speed, the recorded (broadcast) acceleration and a position.
+    The position is given, not integrated from the speed: :meth:`World.use_recorded_leader` puts the leader at the
+    recorded radar gap behind the background HV, because integrating a GNSS speed drifts the gap over a long
+    record (negative on AstaZero pair 2). Past the last sample the leader holds it.
+    """
+
+    __slots__ = ("accel", "accels", "n", "position", "positions", "speed", "speeds")
+
+    def __init__(self, speeds: Sequence[float], accels: Sequence[float], positions: Sequence[float]) -> None:
+        if not len(speeds) == len(accels) == len(positions) or len(speeds) == 0:
+            raise ConfigError("recorded leader", f"need equal, non-empty speeds, accelerations and positions; got "
+                                                 f"{len(speeds)}, {len(accels)}, {len(positions)}")
+        self.speeds = [float(v) for v in speeds]
+        self.accels = [float(a) for a in accels]
+        self.positions = [float(x) for x in positions]
+        for name, values in (("speed", self.speeds), ("accel", self.accels), ("position", self.positions)):
+            bad = [i for i, v in enumerate(values) if not math.isfinite(v)]
+            if bad:
+                raise ConfigError(f"recorded leader {name}", f"non-finite value at sample {bad[0]}")
+        if min(self.speeds) < 0.0:
+            raise ConfigError("recorded leader speed", f"negative speed {min(self.speeds)} m/s")
+        self.n = 0
+        self.position = self.positions[0]
+        self.speed = self.speeds[0]
+        self.accel = self.accels[0]
+
+    def step(self, radar_gap: float) -> None:
+        n = self.n = min(self.n + 1, len(self.speeds) - 1)
+        self.position = self.positions[n]
+        self.speed = self.speeds[n]
+        self.accel = self.accels[n]
