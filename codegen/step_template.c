@@ -13,7 +13,12 @@
  */
 #include <math.h>
 #include <string.h>
+/* The step times its phases (info: tree, condense, solve, total) with a monotonic clock. Targets without POSIX
+ * clocks (bare-metal Cortex-M) build with -DSDHL_CLOCK_US=name, a function `double name(void)` of their own
+ * (a cycle counter, say), or -DSDHL_NO_CLOCK, which reports 0 for every phase. */
+#if !defined(SDHL_NO_CLOCK) && !defined(SDHL_CLOCK_US)
 #include <time.h>
+#endif
 
 #include "${prefix}_condense.h"
 #ifndef SDHL_NO_BACKUP
@@ -144,11 +149,18 @@ int ${prefix}_info_len(void) { return INFO_LEN; }
  * backup solver on ordinary states. */
 void ${prefix}_set_ipm_iter_cap(void *workspace, int cap) { ((ws_t *)workspace)->ipm_iter_cap = cap; }
 
+#if defined(SDHL_NO_CLOCK)
+static double now_us(void) { return 0.0; }
+#elif defined(SDHL_CLOCK_US)
+double SDHL_CLOCK_US(void);
+static double now_us(void) { return SDHL_CLOCK_US(); }
+#else
 static double now_us(void) {
     struct timespec ts;
     clock_gettime(CLOCK_MONOTONIC, &ts);
     return (double)ts.tv_sec * 1e6 + (double)ts.tv_nsec * 1e-3;
 }
+#endif
 
 /* ---------------------------------------------------------------- driver model (eq. 11-14) */
 
