@@ -11,7 +11,7 @@ jerk, a frequency-domain string-stability gain) are ours, for the closed-loop ch
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -323,3 +323,86 @@ def summarize(traj: Trajectories, t_start: float = 0.0, safety_gap: float = SAFE
     result["safety_gap"] = safety_gap
     result["t_start"] = t_start
     return result
+
+
+def min_ttc(gap: ArrayLike, v_rear: ArrayLike, v_front: ArrayLike) -> float:
+    """Minimum time to collision (s) over the run: ``1 / max_inverse_ttc``; ``inf`` when the gap never closes,
+    0 at or past contact."""
+    inv = max_inverse_ttc(gap, v_rear, v_front)
+    if inv <= 0.0:
+        return math.inf
+    return 0.0 if math.isinf(inv) else 1.0 / inv
+
+
+# -- the leader model's online prediction quality (issue 11) ----------------------------------------------------
+
+PREDICTION_HORIZON_S = 1.0
+# A moment-matched spread below this (m/s for speed, m for gap: one step of the CAN signals' 0.01 resolution) is
+# raised to it, so a tree that puts all its mass on one point gets a finite, very sharp NLL instead of a division
+# by zero; such steps are counted as ``degenerate``.
+PREDICTION_SD_FLOOR = 0.01
+Z50 = 0.6744897501960817  # Phi^-1(0.75): central 50 % interval of a Gaussian is mu +- Z50 sd
+Z90 = 1.6448536269514722  # Phi^-1(0.95)
+
+
+def tree_prediction(tree: Mapping[str, Sequence[float]], steps: int, dt: float, v_background: float,
+                    a_leader_now: float) -> tuple[float, float, float, float, int]:
+    """The leader's speed and radar gap ``steps * dt`` ahead as the scenario tree represents them:
+    ``(mean_v, sd_v, mean_gap, sd_gap, deepest_depth)``.
+
+    The distribution is a mixture of point masses over the tree's nodes. A node at depth ``steps`` carries its
+    realisation probability; a shallower node carries its *residual* mass, its probability minus that of its
+    children in the tree (the branches the best-first growth did not add, or pruned), extrapolated from its depth
+    to ``steps`` with its leader acceleration held (the transition into it; the measured one at the root), the
+    speed stopping at 0, and the background HV at its current speed ``v_background`` (as in the prediction). The
+    masses telescope to the root's probability 1, so every branch of the tree counts once. Nodes deeper than
+    ``steps`` are not used. The mixture is summarised by its mean and standard deviation (moment matching).
+    """
+    parent = np.asarray(tree["parent"], dtype=np.int64)
+    depth = np.asarray(tree["depth"], dtype=np.int64)
+    prob = np.asarray(tree["prob"], dtype=float)
+    v = np.asarray(tree["v_leader"], dtype=float)
+    gap = np.asarray(tree["radar_gap"], dtype=float)
+    a = np.asarray(tree["a_leader"], dtype=float).copy()
+    if parent.size == 0:
+        raise ValueError("empty tree")
+    a[parent < 0] = a_leader_now
+    children = np.zeros_like(prob)
+    inner = parent >= 0
+    np.add.at(children, parent[inner], prob[inner])
+    mass = np.where(depth == steps, prob, np.where(depth < steps, np.maximum(prob - children, 0.0), 0.0))
+    total = mass.sum()
+    if not total > 0.0:
+        raise ValueError("tree carries no probability mass")
+    w = mass / total
+    tau = np.maximum(steps - depth, 0) * dt
+    # held acceleration, stopping at 0 speed: travelled distance v tau + a tau^2 / 2 until the stop, then v^2/(2|a|)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_stop = np.where(a < 0.0, v / -a, np.inf)
+    t_run = np.minimum(tau, t_stop)
+    v_end = np.maximum(v + a * t_run, 0.0)
+    travelled = v * t_run + 0.5 * a * t_run * t_run
+    gap_end = gap + v_background * tau - travelled
+    mv = float(w @ v_end)
+    mg = float(w @ gap_end)
+    sv = math.sqrt(max(float(w @ (v_end - mv) ** 2), 0.0))
+    sg = math.sqrt(max(float(w @ (gap_end - mg) ** 2), 0.0))
+    return mv, sv, mg, sg, int(depth.max())
+
+
+def gaussian_scores(mean: ArrayLike, sd: ArrayLike, truth: ArrayLike,
+                    floor: float = PREDICTION_SD_FLOOR) -> dict[str, Any]:
+    """Mean NLL (nats) of ``truth`` under N(mean, max(sd, floor)^2), the fraction inside the central 50 % and 90 %
+    intervals, the RMSE of the mean and how many predictions had ``sd < floor`` (``degenerate``)."""
+    mu = np.asarray(mean, dtype=float)
+    y = np.asarray(truth, dtype=float)
+    s_raw = np.asarray(sd, dtype=float)
+    if mu.size == 0:
+        return {"n": 0, "nll": None, "nll_median": None, "coverage50": None, "coverage90": None, "rmse": None,
+                "degenerate": 0}
+    s = np.maximum(s_raw, floor)
+    z = np.abs(y - mu) / s
+    nll = 0.5 * np.log(2.0 * math.pi * s * s) + 0.5 * z * z
+    return {"n": int(mu.size), "nll": float(nll.mean()), "nll_median": float(np.median(nll)),
+            "coverage50": float(np.mean(z <= Z50)), "coverage90": float(np.mean(z <= Z90)),
+            "rmse": float(np.sqrt(np.mean((y - mu) ** 2))), "degenerate": int(np.count_nonzero(s_raw < floor))}
