@@ -18,7 +18,13 @@ Faults (``SilOptions.faults``, a :class:`hil_sim.faults.FaultSchedule`) act betw
 sensor values, on the plant's actuator lag and on a node's compiled solver call; what the nodes reveal of them
 (rejections, fault flags, mode changes, lost frames, actuator alarms) is recorded as *evidence* per step, and
 ``metrics["faults"]`` gives each fault's detection latency. Every ``AccelCommand`` on the bus is checked against
-the command bounds (``commands_out_of_bounds``).
+the command bounds (``commands_out_of_bounds``): ``[a_emergency, a_max]`` for a command the node's safety layer
+set in that step, ``[a_min, a_max]`` for every other.
+
+The safety layer (:mod:`sdhl_runtime.safety`) runs in every node unless ``SilOptions.safety`` is False; the
+followers' plant executes commands down to its emergency capacity (``hil_sim.vehicles.Follower``). ``metrics``
+gives ``safety`` (on/off), ``safety_interventions``, ``safety_emergency_steps`` and ``safety_min_slack`` per follower
+(the smallest certified worst-case margin above ``d0``, m; None with the layer off), and ``safety_reasons``.
 
 Nothing is lost when a run ends early: ``can.log`` and ``trajectories.csv`` are written as the run goes (flushed
 each step), ``metrics.json`` says ``"partial": true`` from the start until the run completes. In the main thread,
@@ -120,6 +126,9 @@ class SilOptions:
     solve_timeout_ms: float | None = None
     plausibility: PlausibilityLimits | None = None  # the nodes' plausibility limits (default: PlausibilityLimits())
     handle_signals: bool = True  # SIGINT/SIGTERM end the run at a step boundary (main thread only)
+    safety: bool = True  # the nodes' safety layer (issue 13); False: the controllers' commands as they are
+    # called once with the World before the first step (a scripted leader, a cut-in car: see hil_sim.hard)
+    world_hook: Callable[[World], None] | None = None
 
     def __post_init__(self) -> None:
         if self.bus not in BUSES:
@@ -179,10 +188,13 @@ class SilRun:
                             solve_timeout_ns=None if o.solve_timeout_ms is None else round(o.solve_timeout_ms * 1e6))
         for k in range(1, o.n_followers + 1):
             ctrl = shared if k == 1 else Controller(self.config, build_dir=o.build_dir)
-            node = ControllerNode(k, controller=ctrl, timing=timing, plausibility=o.plausibility)
+            node = ControllerNode(k, controller=ctrl, timing=timing, plausibility=o.plausibility, safety=o.safety)
             self.nodes.append(node)
             self.runners.append(LockstepRunner(node, self._open(), budget_ns=round(o.budget_ms * 1e6),
                                                quiet_s=quiet))
+        self._node_by_k = {n.k: n for n in self.nodes}
+        if o.world_hook is not None:
+            o.world_hook(self.world)
         self.encoder = can_dbc.Encoder()
         self.commands = {k: 0.0 for k in range(1, o.n_followers + 1)}
         self.modes = {k: Mode.SDHL.name for k in range(1, o.n_followers + 1)}
@@ -195,6 +207,7 @@ class SilRun:
         self._csv_writer: Any = None
         self._rows_written = 0
         self.commands_checked = 0
+        self._layer_set: dict[int, bool] = {}  # follower -> its safety layer set this step's command
         self.commands_out_of_bounds: list[dict[str, Any]] = []
         self.node_exceptions = 0
         # (t, follower, what): rejections by reason, fault flags, mode changes, lost frames, actuator alarms and
@@ -256,6 +269,9 @@ class SilRun:
             if isinstance(m, AccelCommand):
                 self.commands_checked += 1
                 vmin, vmax = self.config.vehicle.a_min, self.config.vehicle.a_max
+                node = self._node_by_k.get(m.index)
+                if self._layer_set.get(m.index) and node is not None and node.safety is not None:
+                    vmin = node.safety.params.a_emergency  # only the safety layer may brake below a_min
                 if not vmin - _COMMAND_RESOLUTION <= m.accel <= vmax + _COMMAND_RESOLUTION:
                     self.commands_out_of_bounds.append({"t": self.world.t, "follower": m.index, "accel": m.accel})
             if isinstance(m, AccelCommand) and m.index in self.commands:
@@ -331,6 +347,8 @@ class SilRun:
             except Exception as exc:  # noqa: BLE001 - a node bug ends the run cleanly, named and counted
                 self.node_exceptions += 1
                 raise NodeError(runner.node.k, t, exc) from exc
+            d = runner.node.last_safety
+            self._layer_set[runner.node.k] = d is not None and d.intervened
             r = runner.node.last_result
             if r is not None:
                 self.depths.append(r.depth)
@@ -519,6 +537,16 @@ class SilRun:
                 for n in self.nodes],
             "error": None,
         })
+        m["safety"] = "on" if self.options.safety else "off"
+        m["safety_interventions"] = [n.stats.safety_interventions for n in self.nodes]
+        m["safety_emergency_steps"] = [n.stats.safety_emergency for n in self.nodes]
+        m["safety_uncertified_steps"] = [n.stats.safety_uncertified for n in self.nodes]
+        m["safety_skipped_steps"] = [n.stats.safety_skipped for n in self.nodes]
+        m["safety_min_slack"] = [None if n.safety is None or not math.isfinite(n.stats.safety_min_slack)
+                                 else n.stats.safety_min_slack for n in self.nodes]
+        m["safety_reasons"] = [dict(n.stats.safety_reasons) for n in self.nodes]
+        m["peak_decel"] = [float(-np.min(traj.a[:, traj.follower(k)])) if traj.t.size else None
+                           for k in range(1, self.options.n_followers + 1)]
         m["fallback_max_jerk"] = [self._fallback_max_jerk(traj, node) for node in self.nodes]
         m["fallback_jerk_limit"] = [node.jerk_limit.jerk for node in self.nodes]
         if self.injector is not None:

@@ -9,7 +9,9 @@ an Euler update, and neither ever drives backwards:
   ``a_L(k+1)``), clipped to :data:`LEADER_ACCEL_LIMITS` = [-8, 4] m/s^2: about the tyre-road limit of a passenger
   car braking on dry asphalt (mu ~ 0.8) and the strongest launch of an ordinary car. The model itself is unbounded
   (its noise is Gaussian), so the clip only guards against physically impossible draws.
-* :class:`Follower` (a CAV) turns its command ``u`` (held over the step, clipped to ``[a_min, a_max]``) into its
+* :class:`Follower` (a CAV) turns its command ``u`` (held over the step, clipped to its physical capacity
+  ``[a_emergency, a_max]``, -9 m/s^2 by default: the comfort bound ``a_min`` is the controllers', and only the safety
+  layer of :mod:`sdhl_runtime.safety` commands below it) into its
   acceleration through the first-order actuator lag ``a' = (u - a) / tau_a`` of the controller's model
   (eq. 6-9), solved in closed form: ``a(t) = u + (a0 - u) e^{-t/tau}`` and its first and second integrals.
 
@@ -28,6 +30,10 @@ import numpy as np
 from sdhl_runtime.config import DriverModel, Vehicle
 from sdhl_runtime.driver_model import sample_acceleration
 from sdhl_runtime.errors import ConfigError
+from sdhl_runtime.safety import SafetyParams
+
+# m/s^2: a follower's emergency braking capacity (the safety layer's default a_emergency, about 0.9 g)
+FOLLOWER_EMERGENCY_DECEL = SafetyParams().a_emergency
 
 LEADER_ACCEL_LIMITS: tuple[float, float] = (-8.0, 4.0)  # m/s^2, physical limits of the human-driven leader
 
@@ -183,12 +189,14 @@ class Follower:
     """An automated follower: command ``u`` -> first-order actuator lag ``tau_a`` -> exact kinematics.
 
     ``accel`` is the measured acceleration; ``actuator_accel`` the lag's state (equal unless at rest). The
-    command is clipped to ``[a_min, a_max]`` of the vehicle configuration; ``clipped_commands`` counts how often.
+    command is clipped to ``[a_emergency, a_max]`` (the car's capacity: ``a_max`` of the vehicle configuration,
+    ``a_emergency`` below its comfort ``a_min``); ``clipped_commands`` counts how often.
     ``tau_a`` is the configuration's lag (the controller's model) unless given: a plant that lags differently from
     the model is a fault class of ``hil_sim.faults``; the attribute may also be changed between steps.
     """
 
     __slots__ = (
+        "a_emergency",
         "a_max",
         "a_min",
         "accel",
@@ -201,7 +209,7 @@ class Follower:
     )
 
     def __init__(self, vehicle: Vehicle, position: float, speed: float, accel: float = 0.0,
-                 tau_a: float | None = None) -> None:
+                 tau_a: float | None = None, a_emergency: float = FOLLOWER_EMERGENCY_DECEL) -> None:
         if speed < 0.0:
             raise ConfigError("initial_speed", f"must be >= 0, got {speed}")
         if tau_a is not None and not (math.isfinite(tau_a) and tau_a > 0.0):
@@ -210,6 +218,10 @@ class Follower:
         self.tau_a = vehicle.tau_a if tau_a is None else float(tau_a)
         self.a_min = vehicle.a_min
         self.a_max = vehicle.a_max
+        if not (math.isfinite(a_emergency) and a_emergency <= vehicle.a_min):
+            raise ConfigError("a_emergency", f"must be a finite deceleration <= a_min = {vehicle.a_min}, got "
+                                             f"{a_emergency!r}")
+        self.a_emergency = float(a_emergency)
         self.position = float(position)
         self.speed = float(speed)
         self.actuator_accel = float(accel)
@@ -219,8 +231,8 @@ class Follower:
     def step(self, command: float) -> float:
         """Advance one step holding ``command``; returns the command actually applied (after clipping)."""
         u = command
-        if u < self.a_min:
-            u = self.a_min
+        if u < self.a_emergency:
+            u = self.a_emergency
             self.clipped_commands += 1
         elif u > self.a_max:
             u = self.a_max

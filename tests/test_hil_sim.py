@@ -98,7 +98,8 @@ def test_lag_step_response_matches_closed_form() -> None:
 def test_follower_command_is_clipped_to_the_actuator_bounds() -> None:
     f = Follower(VEH, position=0.0, speed=10.0)
     assert f.step(9.0) == VEH.a_max
-    assert f.step(-50.0) == VEH.a_min
+    assert f.step(-50.0) == -9.0  # the car's emergency capacity, below the controllers' comfort a_min
+    assert f.step(-7.0) == -7.0  # the safety layer's emergency commands are executed, not clipped to a_min
     assert f.clipped_commands == 2
 
 

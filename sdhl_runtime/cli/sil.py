@@ -38,6 +38,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="fault schedule (.toml or .json, see docs/faults.md) injected into the run")
     p.add_argument("--solve-timeout-ms", type=float, default=None,
                    help="the nodes discard a solve slower than this (default: no timeout, reproducible lock-step)")
+    p.add_argument("--safety", choices=("on", "off"), default="on",
+                   help="the safety layer between controller and actuator (default on; off shows what it prevents)")
     add_bus(p)
     add_build_dir(p)
     add_driver_params(p)
@@ -101,6 +103,7 @@ def run_one(args: argparse.Namespace, controller: str, out: Path) -> dict[str, A
         duration=args.duration, bus=args.bus, channel=args.channel, realtime=args.realtime,
         budget_ms=args.budget_ms, config=config, build_dir=args.build_dir, out=out,
         leader_gap=getattr(profile, "leader_gap", None), faults=faults, solve_timeout_ms=args.solve_timeout_ms,
+        safety=getattr(args, "safety", "on") == "on",
     )
     sil = SilRun(options)
     update, close = _progress(sys.stderr.isatty() and args.duration >= 5, f"sil {controller}")
@@ -145,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         names = list(results)
         print(f"{'metric':<24}" + "".join(f"{n:>26}" for n in names))
-        rows = list(SUMMARY) + ["deadline_misses", "missed_commands", "rejected_frames", "realtime_factor"]
+        rows = list(SUMMARY) + ["safety", "safety_interventions", "safety_min_slack", "peak_decel"]
+        rows += ["deadline_misses", "missed_commands", "rejected_frames", "realtime_factor"]
         for key in rows:
             print(f"{key:<24}" + "".join(f"{_fmt(results[n].get(key)):>26}" for n in names))
         ct = [results[n]["compute_time_us"] for n in names]
