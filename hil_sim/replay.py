@@ -3,16 +3,25 @@
 The background HV drives exactly the recorded speed of the pair's *leader*; the platoon's human leader (the
 stochastic driver model) follows it, starting where the recorded *follower* was: the recorded initial gap,
 so a record that starts at standstill, where the model's equilibrium gap is zero, still starts sensibly.
+
+The human grid (``sdhl evaluate --grid human``, :class:`HumanWindow`) turns it around: the pair's recorded
+*follower* is the platoon leader, replayed exactly (:meth:`hil_sim.world.World.use_recorded_leader`), and the
+recorded *leader* is the background HV. Over the settle before the record both hold the leader's first recorded
+speed at the first recorded gap, and the automated followers start at the desired gap at that speed.
 """
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
+
 from sdhl_runtime.errors import ConfigError
 
-from .calib_data import load_pairs
+from .calib_data import Pair, load_pairs
 from .profiles import ReplayProfile
 
 
@@ -32,3 +41,82 @@ def replay_profile(paths: Sequence[str | Path], pair_id: int, duration: float | 
         raise ConfigError("--replay", f"pair {pair_id} starts with a gap of {gap0:.2f} m; need > 0.5 m")
     profile.leader_gap = gap0  # type: ignore[attr-defined]
     return profile
+
+
+# -- the human grid (``sdhl evaluate --grid human``) --------------------------------------------------------------
+
+DEFAULT_HUMAN_WINDOW = 300.0  # s: a longer record is cut into windows of this length
+MIN_HUMAN_WINDOW = 30.0  # s: a shorter tail is merged into the window before it
+
+
+@dataclass(frozen=True)
+class HumanWindow:
+    """Seconds ``[start, start + duration]`` of one recorded pair, as the human grid drives it: the pair's leader
+    is the background HV (``v_front``), its follower the platoon leader (``v_lead``, ``a_lead``, radar ``gap``)."""
+
+    pair: int
+    start: float
+    dt: float
+    source: str  # the CSV file's stem, e.g. ngsim_i80_precise_pairs
+    v_front: tuple[float, ...]
+    v_lead: tuple[float, ...]
+    a_lead: tuple[float, ...]
+    gap: tuple[float, ...]
+
+    @property
+    def duration(self) -> float:
+        return (len(self.v_front) - 1) * self.dt
+
+    def settle_steps(self, settle: float) -> int:
+        return round(settle / self.dt)
+
+    def background_speeds(self, settle: float) -> list[float]:
+        """The background HV's speed per step: the leader's first recorded speed over the settle, then the
+        recorded front car (one step jumps from one to the other at the start of the record)."""
+        return [self.v_lead[0]] * self.settle_steps(settle) + list(self.v_front)
+
+    def leader_samples(self, settle: float, n_rows: int) -> tuple[list[float], list[float], list[float]]:
+        """Speed, broadcast acceleration and radar gap of the platoon leader per world step (``n_rows`` of them):
+        over the settle the first recorded speed at the first recorded gap with acceleration 0, then the record."""
+        hold = self.settle_steps(settle)
+        v = [self.v_lead[0]] * hold + list(self.v_lead)
+        a = [0.0] * hold + list(self.a_lead)
+        g = [self.gap[0]] * hold + list(self.gap)
+        if n_rows > len(v):
+            raise ConfigError("--duration", f"pair {self.pair}: {n_rows} steps asked, the window has {len(v)}")
+        return v[:n_rows], a[:n_rows], g[:n_rows]
+
+
+def human_windows(pairs: Sequence[Pair], window: float = DEFAULT_HUMAN_WINDOW,
+                  min_window: float = MIN_HUMAN_WINDOW) -> list[HumanWindow]:
+    """Each pair as one window, or cut into windows of ``window`` seconds when longer (a tail shorter than
+    ``min_window`` joins the window before it). A record with a gap of 0 (a recorded contact) cannot be replayed
+    as a radar gap and is an error naming the pair."""
+    if not (math.isfinite(window) and window >= min_window):
+        raise ConfigError("--window", f"must be >= {min_window:g} s, got {window}")
+    out: list[HumanWindow] = []
+    for p in pairs:
+        if not p.gap.min() > 0.0:
+            i = int(np.argmin(p.gap))
+            raise ConfigError(f"--data {p.source}: pair {p.pair_id}: column gap",
+                              f"gap {p.gap[i]:g} m at t = {p.t[i]:g} s; the human grid needs gaps > 0")
+        per = round(window / p.dt)
+        n = p.n
+        starts = list(range(0, max(n - 1, 1), per))
+        if len(starts) > 1 and (n - 1 - starts[-1]) * p.dt < min_window:
+            starts.pop()
+        for j, i0 in enumerate(starts):
+            i1 = starts[j + 1] if j + 1 < len(starts) else n - 1
+            sl = slice(i0, i1 + 1)
+            out.append(HumanWindow(
+                pair=p.pair_id, start=round(i0 * p.dt, 6), dt=p.dt, source=Path(p.source).stem,
+                v_front=tuple(float(x) for x in p.v_leader[sl]), v_lead=tuple(float(x) for x in p.v_follower[sl]),
+                a_lead=tuple(float(x) for x in p.a_follower[sl]), gap=tuple(float(x) for x in p.gap[sl])))
+    return out
+
+
+def load_human_windows(paths: Sequence[str | Path], pair_ids: Sequence[int] | None = None,
+                       window: float = DEFAULT_HUMAN_WINDOW) -> list[HumanWindow]:
+    """:func:`human_windows` of the pairs in ``paths`` (all, or ``pair_ids`` in that order), read and validated by
+    :func:`hil_sim.calib_data.load_pairs` (its errors name file, pair and column)."""
+    return human_windows(load_pairs(paths, pair_ids), window)
