@@ -43,15 +43,16 @@ from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import ControllerInput
 
 from .eval_stats import mean_ci, paired_difference, pooled_relative_change
+from .metrics import PREDICTION_HORIZON_S, gaussian_scores, tree_prediction
 from .profiles import DEFAULT_SETTLE, PAPER_GRID, PiecewiseAccelProfile, ReplayProfile, Scenario
 
-GRIDS = ("paper", "replay")
+GRIDS = ("paper", "replay", "human")
 CONTROLLERS = ("sdhl", "baseline")
 # 18 cells x 2 controllers x 20 seeds = 720 runs of 60 s: about 10 min on 2 cores at ~1.2 runs/s (docs/evaluation.md)
 DEFAULT_SEEDS = 20
 DEFAULT_DURATION = 60.0
 DEFAULT_WORKERS = 2
-RECORD_VERSION = 1  # bump when a record's content changes, so old run files are redone, not mixed in
+RECORD_VERSION = 2  # bump when a record's content changes, so old run files are redone, not mixed in
 RECORD_SCHEMA = "sdhl-evaluate-run/1"
 # the representative cells of the trajectory figures, and where the scenario tree is drawn
 CASE1_CELL = (1, 2.0, 2.0)
@@ -69,7 +70,7 @@ NEGLIGIBLE_PCT = 0.5  # a relative change whose whole 95 % interval is inside +-
 class Cell:
     """One cell of a grid: a paper scenario (case 1 or 2, accel, range) or a replay window of a real pair."""
 
-    case: int | str  # 1, 2 or "replay"
+    case: int | str  # 1, 2, "replay" or "human"
     accel: float | None = None
     range: float | None = None
     pair: int | None = None
@@ -77,9 +78,15 @@ class Cell:
     speeds: tuple[float, ...] = field(default=(), compare=False, repr=False)  # replay: the front car's speed
     dt: float = 0.1
     note: str = ""
+    source: str = ""  # human: the CSV file's stem (groups the statistics by data set)
+    # human: the recorded pair window (hil_sim.replay.HumanWindow) the leader and background HV replay
+    human: Any = field(default=None, compare=False, repr=False)
 
     @property
     def id(self) -> str:
+        if self.case == "human":
+            assert self.window is not None  # set by human_cells
+            return f"human_p{self.pair}_t{self.window[0]:g}"
         if self.case == "replay":
             assert self.window is not None  # set by replay_cells
             return f"replay_p{self.pair}_t{self.window[0]:g}"
@@ -87,7 +94,7 @@ class Cell:
 
     @property
     def label(self) -> str:
-        if self.case == "replay":
+        if self.case in ("replay", "human"):
             assert self.window is not None
             return f"pair {self.pair} ({self.window[0]:g}-{self.window[1]:g} s)"
         if self.case == 1:
@@ -95,16 +102,24 @@ class Cell:
         return f"C2 {self.accel:g} m/s², −{self.range:g} m/s"
 
     def describe(self) -> dict[str, Any]:
-        return {"case": self.case, "accel": self.accel, "range": self.range, "pair": self.pair,
-                "window": list(self.window) if self.window else None}
+        out = {"case": self.case, "accel": self.accel, "range": self.range, "pair": self.pair,
+               "window": list(self.window) if self.window else None}
+        if self.source:
+            out["source"] = self.source
+        return out
 
     def natural_duration(self, settle: float) -> float | None:
         """A replay lasts its window plus the settle time; paper cells have no length of their own."""
+        if self.case == "human":
+            return settle + self.human.duration
         if self.case == "replay":
             return settle + (len(self.speeds) - 1) * self.dt
         return None
 
     def profile(self, duration: float, settle: float) -> PiecewiseAccelProfile:
+        if self.case == "human":
+            speeds = self.human.background_speeds(settle)
+            return ReplayProfile(speeds[:max(round(duration / self.dt) + 1, 2)], self.dt, name=self.id)
         if self.case == "replay":
             hold = [self.speeds[0]] * round(settle / self.dt)
             n = round(duration / self.dt) + 1 - len(hold)
@@ -116,6 +131,10 @@ class Cell:
         out = self.describe()
         if self.speeds:
             out["speeds_sha"] = hashlib.sha256(json.dumps(self.speeds).encode()).hexdigest()[:16]
+        if self.human is not None:
+            h = self.human
+            out["record_sha"] = hashlib.sha256(json.dumps([h.v_front, h.v_lead, h.a_lead, h.gap, h.dt]).encode()
+                                               ).hexdigest()[:16]
         return out
 
 
@@ -235,6 +254,12 @@ def replay_cells(traces: Sequence[Any]) -> list[Cell]:
     return cells
 
 
+def human_cells(windows: Sequence[Any]) -> list[Cell]:
+    """One cell per :class:`hil_sim.replay.HumanWindow` (a pair, or a window of a long pair)."""
+    return [Cell("human", pair=w.pair, window=(w.start, round(w.start + w.duration, 6)), dt=w.dt, source=w.source,
+                 human=w, note=f"{w.source} pair {w.pair}") for w in windows]
+
+
 def select_cells(cells: Sequence[Cell], ids: Sequence[str] | None, grid: str) -> list[Cell]:
     """The cells named in ``ids`` (``--cells``), in grid order; all of them when ``ids`` is None."""
     if ids is None:
@@ -318,17 +343,18 @@ def _series(traj: Any) -> dict[str, Any]:
 
 def extra_metrics(traj: Any, t_start: float) -> dict[str, Any]:
     """MOEs that ``summarize`` does not give: time-mean ``P_s``, peak ``1/TTC``, string-stability gain."""
-    from .metrics import max_inverse_ttc, mean_perceived_safety, string_stability_gain
+    from .metrics import max_inverse_ttc, mean_perceived_safety, min_ttc, string_stability_gain
 
     rows = traj.t >= t_start - 1e-9
     dt = float(traj.t[1] - traj.t[0])
-    mean_ps, inv_ttc = [], []
+    mean_ps, inv_ttc, ttc = [], [], []
     for k in range(1, traj.n_followers + 1):
         i = traj.follower(k)
         g, vr, vf = traj.gap[rows, i], traj.v[rows, i], traj.v[rows, i - 1]
         mean_ps.append(mean_perceived_safety(g, vr, vf))
         inv_ttc.append(max_inverse_ttc(g, vr, vf))
-    out: dict[str, Any] = {"mean_ps": mean_ps, "max_inverse_ttc": inv_ttc}
+        ttc.append(min_ttc(g, vr, vf))  # inf (JSON null) when the gap never closed
+    out: dict[str, Any] = {"mean_ps": mean_ps, "max_inverse_ttc": inv_ttc, "min_ttc": ttc}
     if traj.n_followers >= 2:
         try:
             est = string_stability_gain(traj.a[rows, traj.follower(1)], traj.a[rows, traj.follower(2)], dt)
@@ -365,6 +391,76 @@ def scenario_tree(config: SdhlConfig, build_dir: Path, state: ControllerInput, t
             "status": res.status, "depth": res.depth, "nodes": res.nodes, "dt": config.vehicle.dt, **tree}
 
 
+class LeaderPredictions:
+    """The leader model's online 1 s-ahead prediction, as follower 1's compiled tree represents it after each of
+    its steps (:func:`hil_sim.metrics.tree_prediction`), scored against what the (recorded) leader did 1 s later.
+
+    Wraps the public ``step`` of follower 1's controller: after every successful step it reads ``tree()`` (at most
+    ``8 n_max`` doubles) and keeps five numbers. Follower 1's tree is the leader's: the driver model sees only the
+    leader's state, so every follower's tree predicts the same leader.
+    """
+
+    def __init__(self, sil: Any, horizon_s: float = PREDICTION_HORIZON_S) -> None:
+        self.dt = sil.config.vehicle.dt
+        self.steps = round(horizon_s / self.dt)
+        self.horizon_s = horizon_s
+        self.rows: list[tuple[int, float, float, float, float, int]] = []
+        ctrl = sil.nodes[0].controller
+        real = ctrl.step
+        world = sil.world
+
+        def step(state: ControllerInput) -> Any:
+            result = real(state)
+            if result.ok:
+                pred = tree_prediction(ctrl.tree(), self.steps, self.dt, state.v_leader + state.leader_range_rate,
+                                       state.a_leader)
+                self.rows.append((world.step_index, *pred))
+            return result
+
+        ctrl.step = step
+
+    def scores(self, traj: Any, t_start: float, controller: str) -> dict[str, Any]:
+        """``{"nll_1s", "coverage50_1s", "coverage90_1s"}`` (each ``{"v_leader", "radar_gap"}``; None for the
+        baseline, whose one-branch tree is a point, not a distribution), ``rmse_1s`` of the mean (both), and counts.
+        Steps from ``t_start`` whose truth 1 s later is inside the run are scored."""
+        from .world import LEADER
+
+        n0 = round(t_start / self.dt)
+        last = traj.t.size - 1
+        rows = np.array([r for r in self.rows if r[0] >= n0 and r[0] + self.steps <= last], dtype=float)
+        out: dict[str, Any] = {"horizon_s": self.horizon_s, "scored_steps": int(rows.shape[0]),
+                               "distribution": "point (one-branch tree): not scored" if controller == "baseline"
+                               else "tree residual-mass mixture, moment-matched Gaussian"}
+        names = ("v_leader", "radar_gap")
+        if rows.shape[0] == 0:
+            return {**out, **{k: None for k in ("nll_1s", "coverage50_1s", "coverage90_1s", "rmse_1s")}}
+        idx = rows[:, 0].astype(int) + self.steps
+        truth = {"v_leader": traj.v[idx, LEADER], "radar_gap": traj.gap[idx, LEADER]}
+        sc = {"v_leader": gaussian_scores(rows[:, 1], rows[:, 2], truth["v_leader"]),
+              "radar_gap": gaussian_scores(rows[:, 3], rows[:, 4], truth["radar_gap"])}
+        out["rmse_1s"] = {k: sc[k]["rmse"] for k in names}
+        out["reached_horizon"] = float(np.mean(rows[:, 5] >= self.steps))
+        if controller == "baseline":
+            out.update({k: None for k in ("nll_1s", "nll_median_1s", "coverage50_1s", "coverage90_1s")})
+        else:
+            out["nll_1s"] = {k: sc[k]["nll"] for k in names}
+            out["nll_median_1s"] = {k: sc[k]["nll_median"] for k in names}
+            out["coverage50_1s"] = {k: sc[k]["coverage50"] for k in names}
+            out["coverage90_1s"] = {k: sc[k]["coverage90"] for k in names}
+            out["degenerate"] = {k: sc[k]["degenerate"] for k in names}
+        return out
+
+
+def _recorded_leader_hook(cell: Cell, settle: float) -> Callable[[Any], None]:
+    """SilOptions.world_hook of a human cell: the leader replays the window's recorded follower."""
+
+    def hook(world: Any) -> None:
+        v, a, g = cell.human.leader_samples(settle, world.n_steps + 1)
+        world.use_recorded_leader(v, a, g)
+
+    return hook
+
+
 def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
     """Run one closed loop and return its JSON record (picklable in and out: local pool and Dask workers)."""
     from .sil import SilOptions, SilRun
@@ -386,16 +482,22 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
                 captured["input"] = follower_input(sil.world, 1)
                 captured["t"] = sil.world.t
 
+    human = cell.case == "human"
     options = SilOptions(profile=profile, n_followers=settings.n_followers, controller=spec.controller,
                          seed=spec.seed, duration=duration, config=settings.config, build_dir=build_dir,
-                         metrics_t_start=settings.settle, on_step=on_step)
+                         metrics_t_start=settings.settle, on_step=on_step,
+                         world_hook=_recorded_leader_hook(cell, settings.settle) if human else None)
     sil = SilRun(options)
+    predictions = LeaderPredictions(sil) if human else None
     result = sil.run()
     if result.partial:
         raise RunInterrupted(f"run {spec.id} stopped at step {result.metrics.get('steps')}")
     traj = sil.world.trajectories()
     metrics = dict(result.metrics)
     metrics.update(extra_metrics(traj, settings.settle))
+    metrics["solver_failures"] = [int(ns.get("solver_failures") or 0) for ns in metrics.get("node_stats", [])]
+    if predictions is not None:
+        metrics["prediction"] = predictions.scores(traj, settings.settle, spec.controller)
     record: dict[str, Any] = {
         "schema": RECORD_SCHEMA,
         "id": spec.id,
@@ -668,6 +770,9 @@ SCALARS: tuple[tuple[str, str, str], ...] = (
     ("min_ps.min", "", "minimum P_s, lower of the followers"),
     ("mean_ps.mean", "", "time-mean P_s, mean of the followers"),
     ("max_inverse_ttc.max", "1/s", "peak 1/TTC, higher of the followers"),
+    ("min_ttc.f1", "s", "minimum TTC, follower 1 (runs whose gap never closed left out)"),
+    ("min_ttc.f2", "s", "minimum TTC, follower 2 (runs whose gap never closed left out)"),
+    ("solver_failures.total", "", "steps whose compiled solve failed, both followers"),
     ("min_gap.f1", "m", "minimum following distance, follower 1"),
     ("min_gap.f2", "m", "minimum following distance, follower 2"),
     ("min_gap.min", "m", "minimum following distance, lower of the followers"),
@@ -681,6 +786,12 @@ SCALARS: tuple[tuple[str, str, str], ...] = (
     ("compute_time_us.p99", "µs", "node step time, 99th percentile"),
     ("tree_depth.median", "steps", "scenario-tree depth, median over steps"),
     ("deadline_misses", "", "steps over the compute budget"),
+    ("prediction.rmse_1s.v_leader", "m/s", "leader speed 1 s ahead: RMSE of the tree's mean"),
+    ("prediction.rmse_1s.radar_gap", "m", "leader radar gap 1 s ahead: RMSE of the tree's mean"),
+    ("prediction.nll_1s.v_leader", "nats", "leader speed 1 s ahead: mean NLL (SDHL)"),
+    ("prediction.nll_1s.radar_gap", "nats", "leader radar gap 1 s ahead: mean NLL (SDHL)"),
+    ("prediction.coverage90_1s.v_leader", "", "leader speed 1 s ahead: inside the central 90 % (SDHL)"),
+    ("prediction.coverage90_1s.radar_gap", "", "leader radar gap 1 s ahead: inside the central 90 % (SDHL)"),
 )
 SCALAR_KEYS = tuple(k for k, _, _ in SCALARS)
 
@@ -700,6 +811,10 @@ def scalars(metrics: dict[str, Any]) -> dict[str, float | None]:
     out: dict[str, float | None] = {}
     for key in SCALAR_KEYS:
         name, _, part = key.partition(".")
+        if name == "prediction":  # nested: prediction.<score>.<variable>
+            score, _, var = part.partition(".")
+            out[key] = _num(((metrics.get("prediction") or {}).get(score) or {}).get(var))
+            continue
         if name == "oscillation_transfer":
             ot = metrics.get("oscillation_transfer") or []
             out[key] = _num(ot[0]) if ot else None
@@ -759,6 +874,22 @@ HEADLINE: tuple[dict[str, Any], ...] = (
 )
 
 
+# The human grid's figures (issue 11): the recorded humans are not the paper's grid, so there is no paper figure.
+HUMAN_HEADLINE: tuple[dict[str, Any], ...] = tuple(
+    {"key": key, "label": label, "paper": "–", "paper_pct": None, "better": better}
+    for key, label, better in (
+        ("min_gap.f1", "Minimum gap, follower 1", "higher"),
+        ("min_gap.f2", "Minimum gap, follower 2", "higher"),
+        ("min_ttc.f1", "Minimum TTC, follower 1", "higher"),
+        ("min_ttc.f2", "Minimum TTC, follower 2", "higher"),
+        ("accel_range.f1", "Acceleration range, follower 1", "lower"),
+        ("accel_range.f2", "Acceleration range, follower 2", "lower"),
+        ("rms_jerk.f1", "RMS jerk, follower 1", "lower"),
+        ("rms_jerk.f2", "RMS jerk, follower 2", "lower"),
+        ("oscillation_transfer", "Oscillation transfer O_t", "lower"),
+    ))
+
+
 def _cell_runs(records: dict[str, dict[str, Any]], specs: Sequence[RunSpec]) -> dict[str, dict[str, list[Any]]]:
     """cell id -> controller -> [(seed, scalars)] in plan order (only finished runs)."""
     out: dict[str, dict[str, list[Any]]] = {}
@@ -805,9 +936,50 @@ def _groups(cells: Sequence[Cell]) -> dict[str, list[Cell]]:
     return groups
 
 
-def headline(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """Each paper headline figure against ours: the mean over cells of the per-cell relative change."""
+def _human_groups(cells: Sequence[Cell]) -> dict[str, list[Cell]]:
+    groups: dict[str, list[Cell]] = {"all": list(cells)}
+    sources = list(dict.fromkeys(c.source for c in cells))
+    if len(sources) > 1:
+        for src in sources:
+            groups[src] = [c for c in cells if c.source == src]
+    return groups
+
+
+def human_headline(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """The human grid's figures, paired over windows: each window (one deterministic run per controller) is one
+    pair; the relative change of the means over windows, with a paired bootstrap over windows
+    (:func:`hil_sim.eval_stats.paired_difference`), for all windows and per data set."""
     cells = list(dict.fromkeys(s.cell for s in specs))
+    grouped = _cell_runs(records, specs)
+    out = []
+    for item in HUMAN_HEADLINE:
+        entry = dict(item)
+        for name, sub in _human_groups(cells).items():
+            s_vals, b_vals = [], []
+            for c in sub:
+                s1, b1 = _paired(grouped.get(c.id, {}), item["key"])
+                s_vals += s1
+                b_vals += b1
+            pd = paired_difference(s_vals, b_vals)
+            entry[name] = {"n_cells": pd["n_pairs"], "mean_pct": pd["rel_change_pct"], "ci95_pct": pd["rel_ci95_pct"],
+                           "mean_diff": pd["mean_diff"], "ci95_diff": pd["ci95"],
+                           "sdhl_mean": float(np.mean([v for v, w in zip(s_vals, b_vals)
+                                                       if v is not None and w is not None]))
+                           if pd["n_pairs"] else None,
+                           "baseline_mean": float(np.mean([w for v, w in zip(s_vals, b_vals)
+                                                           if v is not None and w is not None]))
+                           if pd["n_pairs"] else None}
+        entry["verdict"] = verdict(entry)
+        out.append(entry)
+    return out
+
+
+def headline(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each paper headline figure against ours: the mean over cells of the per-cell relative change (the human
+    grid: :func:`human_headline`)."""
+    cells = list(dict.fromkeys(s.cell for s in specs))
+    if cells and all(c.case == "human" for c in cells):
+        return human_headline(specs, records)
     grouped = _cell_runs(records, specs)
     out = []
     for item in HEADLINE:
@@ -882,7 +1054,42 @@ def checks(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> dict
                                    if (r["metrics"].get("tree_depth") or {}).get("min") is not None), default=None),
             "deadline_misses": sum(int(r["metrics"].get("deadline_misses") or 0) for _, r in runs),
             "missed_commands": sum(int(r["metrics"].get("missed_commands") or 0) for _, r in runs),
+            "solver_failures": sum(sum(r["metrics"].get("solver_failures") or []) for _, r in runs),
+            "runs_with_solver_failures": sum(1 for _, r in runs if sum(r["metrics"].get("solver_failures") or [])),
+            "runs_min_ttc_below_4s": sum(1 for _, r in runs
+                                         if any(t is not None and t < 4.0 for t in r["metrics"].get("min_ttc") or [])),
+            # contacts of the leader with the background HV: a replayed record that itself touches
+            "leader_contacts": sum(1 for _, r in runs for c in r["metrics"].get("collisions_detail", [])
+                                   if c["rear"] == 1),
         }
+        preds = [r["metrics"]["prediction"] for _, r in runs if r["metrics"].get("prediction")]
+        if preds:
+            out[ctrl]["prediction"] = prediction_summary(preds)
+    return out
+
+
+def prediction_summary(preds: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Step-weighted means over runs of each prediction score (``{"v_leader", "radar_gap"}``), and the share of
+    steps whose tree reached the horizon."""
+    out: dict[str, Any] = {"runs": len(preds), "scored_steps": sum(int(p.get("scored_steps") or 0) for p in preds)}
+    for score in ("rmse_1s", "nll_1s", "nll_median_1s", "coverage50_1s", "coverage90_1s"):
+        entry: dict[str, float | None] = {}
+        for var in ("v_leader", "radar_gap"):
+            vals = [(float(p[score][var]), int(p["scored_steps"])) for p in preds
+                    if isinstance(p.get(score), dict) and _num(p[score].get(var)) is not None]
+            w = sum(n for _, n in vals)
+            if score == "rmse_1s":  # pool the squared errors, not the RMSEs
+                entry[var] = math.sqrt(sum(v * v * n for v, n in vals) / w) if w else None
+            else:
+                entry[var] = sum(v * n for v, n in vals) / w if w else None
+        out[score] = entry if any(v is not None for v in entry.values()) else None
+    reached = [(float(p["reached_horizon"]), int(p["scored_steps"])) for p in preds
+               if _num(p.get("reached_horizon")) is not None]
+    w = sum(n for _, n in reached)
+    out["reached_horizon"] = sum(v * n for v, n in reached) / w if w else None
+    degenerate = [p.get("degenerate") for p in preds if isinstance(p.get("degenerate"), dict)]
+    out["degenerate"] = {var: sum(int(d.get(var) or 0) for d in degenerate) for var in ("v_leader", "radar_gap")} \
+        if degenerate else None
     return out
 
 
