@@ -91,6 +91,10 @@ from .state import ControllerInput
 _SOLVE_TIME_MAX_US = 1_000_000
 _COMMAND_DECIMALS = 2  # AccelDesired's step in sdhl.dbc is 0.01 m/s^2: what the actuator receives
 _COMMAND_RESOLUTION = 10.0 ** -_COMMAND_DECIMALS
+# Half the 0.01 step of Speed, Accel, RadarGap and RadarRangeRate in sdhl.dbc: the safety layer takes each sensor value
+# at the unfavourable end of its quantisation interval (gap shorter, ego faster, predecessor slower), so that the
+# rounding on the bus cannot eat into the certified margin (it cost up to 9 mm at 30 m/s in the SIL otherwise).
+_SENSOR_HALF_STEP = 0.005
 # m: below this certified slack an accepted command is rounded down too (rounding to nearest can cost ~3 mm)
 _ROUNDING_SLACK = 0.01
 
@@ -491,7 +495,9 @@ class ControllerNode:
                 u_prev = c
             if at <= sampled:
                 break
-        d = layer.filter(command, ego.radar_gap, ego.speed, ego.accel, ego.speed + rr.radar_range_rate, a_pred,
+        h = _SENSOR_HALF_STEP
+        d = layer.filter(command, max(ego.radar_gap - h, 0.0), ego.speed + h, ego.accel + h,
+                         max(ego.speed + rr.radar_range_rate - 2.0 * h, 0.0), a_pred,
                          u_prev=u_prev, age=age, v_pred_age=v_pred_age)
         self.last_safety = d
         if not d.intervened:
