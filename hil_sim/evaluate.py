@@ -46,7 +46,7 @@ from .eval_stats import mean_ci, paired_difference, pooled_relative_change
 from .metrics import PREDICTION_HORIZON_S, gaussian_scores, tree_prediction
 from .profiles import DEFAULT_SETTLE, PAPER_GRID, PiecewiseAccelProfile, ReplayProfile, Scenario
 
-GRIDS = ("paper", "replay", "human")
+GRIDS = ("paper", "replay", "human", "hard")  # hard: hil_sim.hard (issue 13)
 CONTROLLERS = ("sdhl", "baseline")
 # 18 cells x 2 controllers x 20 seeds = 720 runs of 60 s: about 10 min on 2 cores at ~1.2 runs/s (docs/evaluation.md)
 DEFAULT_SEEDS = 20
@@ -165,6 +165,7 @@ class Settings:
     # controller -> SHA-256 of its compiled library. The spec hash does not change when the generator's C changes
     # and a solver is rebuilt in place; the digest does, so such runs are neither mixed nor reused.
     solver_digests: tuple[tuple[str, str], ...] = ()
+    safety: bool = True  # the nodes' safety layer (--safety); a hard cell sets its own
 
     def solver_digest(self, controller: str) -> str | None:
         return dict(self.solver_digests).get(controller)
@@ -189,6 +190,7 @@ class Settings:
             "solver_sha256": self.solver_digest(spec.controller),
             "detail": spec.detail,
             "tree_time": self.tree_time if self._records_tree(spec) else None,
+            **({} if self.safety else {"safety": False}),  # the default leaves earlier fingerprints valid
         }
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:20]
 
@@ -483,10 +485,13 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
                 captured["t"] = sil.world.t
 
     human = cell.case == "human"
+    sil_kwargs: dict[str, Any] = {"safety": settings.safety,
+                                  "world_hook": _recorded_leader_hook(cell, settings.settle) if human else None}
+    if hasattr(cell, "sil_extras"):  # hil_sim.hard: the scenario's layer, leader, faults, cut-in car, plant lag
+        sil_kwargs.update(cell.sil_extras(spec.seed, settings.settle, duration, settings.config))
     options = SilOptions(profile=profile, n_followers=settings.n_followers, controller=spec.controller,
                          seed=spec.seed, duration=duration, config=settings.config, build_dir=build_dir,
-                         metrics_t_start=settings.settle, on_step=on_step,
-                         world_hook=_recorded_leader_hook(cell, settings.settle) if human else None)
+                         metrics_t_start=settings.settle, on_step=on_step, **sil_kwargs)
     sil = SilRun(options)
     predictions = LeaderPredictions(sil) if human else None
     result = sil.run()
@@ -498,6 +503,8 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
     metrics["solver_failures"] = [int(ns.get("solver_failures") or 0) for ns in metrics.get("node_stats", [])]
     if predictions is not None:
         metrics["prediction"] = predictions.scores(traj, settings.settle, spec.controller)
+    if hasattr(cell, "finish"):  # hil_sim.hard: the cut-in car's gap and TTC, standstill gaps
+        cell.finish(metrics, sil, settings.settle)
     record: dict[str, Any] = {
         "schema": RECORD_SCHEMA,
         "id": spec.id,
