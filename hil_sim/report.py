@@ -66,7 +66,8 @@ def _cells(doc: dict[str, Any]) -> list[dict[str, Any]]:
     seen: dict[str, dict[str, Any]] = {}
     for entry in doc["aggregate"]:
         if entry["cell"] not in seen:
-            seen[entry["cell"]] = {k: entry.get(k) for k in ("cell", "case", "accel", "range", "pair", "window")}
+            seen[entry["cell"]] = {k: entry.get(k) for k in ("cell", "case", "accel", "range", "pair", "window",
+                                                             "source")}
     for c in seen.values():
         c["label"] = cell_label(c)
         c["short"] = cell_short(c)
@@ -74,7 +75,7 @@ def _cells(doc: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def cell_label(c: dict[str, Any]) -> str:
-    if c["case"] == "replay":
+    if c["case"] in ("replay", "human"):
         w = c.get("window") or [0, 0]
         return f"pair {c['pair']} ({w[0]:g}-{w[1]:g} s)"
     if c["case"] == 1:
@@ -85,6 +86,9 @@ def cell_label(c: dict[str, Any]) -> str:
 def cell_short(c: dict[str, Any]) -> str:
     if c["case"] == "replay":
         return f"p{c['pair']}"
+    if c["case"] == "human":
+        w = c.get("window") or [0, 0]
+        return f"p{c['pair']}" + (f"@{w[0]:g}" if w[0] else "")
     if c["case"] == 1:
         return f"±{c['accel']:g}/±{c['range']:g}"
     return f"{c['accel']:g}/−{c['range']:g}"
@@ -113,7 +117,8 @@ def _groups(cells: list[dict[str, Any]]) -> list[tuple[str, list[dict[str, Any]]
     out = []
     for case, title in ((1, "Case 1: oscillating background HV (accel / range)"),
                         (2, "Case 2: braking background HV (decel / reduction)"),
-                        ("replay", "Replay: real front-vehicle speed")):
+                        ("replay", "Replay: real front-vehicle speed"),
+                        ("human", "Human grid: recorded human followers lead the platoon")):
         sub = [c for c in cells if c["case"] == case]
         if sub:
             out.append((title, sub))
@@ -464,6 +469,8 @@ def draw_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, A
     camp = doc["campaign"]
     settle = float(camp["settle"])
     figures: list[Path] = []
+    if camp.get("grid") == "human":
+        return draw_human_figures(doc, details, out, cells, settle)
     # trajectories of the representative cells (paper grid) or of the first two replay cells
     reps = [c for c in cells if (c["case"], c["accel"], c["range"]) in
             ((1, 2.0, 2.0), (2, -6.0, 5.0))] or cells[:2]
@@ -514,6 +521,112 @@ def draw_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, A
     return figures
 
 
+HUMAN_PAIRED_KEYS = (("min_gap", "minimum gap (m)"), ("min_ttc", "minimum TTC (s)"),
+                     ("accel_range", "acceleration range (m/s²)"), ("rms_jerk", "RMS jerk (m/s³)"))
+
+
+def fig_human_paired(doc: dict[str, Any], path: Path) -> Path:
+    """One point per window: SDHL against the baseline, per metric and follower, with the line of equality."""
+    plt = _plt()
+    nf = int(doc["campaign"].get("n_followers") or 2)
+    by: dict[tuple[str, str], dict[str, Any]] = {(r["cell"], r["controller"]): r["metrics"] for r in doc["runs"]}
+    cells = list(dict.fromkeys(r["cell"] for r in doc["runs"]))
+    fig, axes = plt.subplots(min(nf, 2), len(HUMAN_PAIRED_KEYS), figsize=(3.2 * len(HUMAN_PAIRED_KEYS),
+                                                                         3.0 * min(nf, 2)), squeeze=False)
+    for k in range(min(nf, 2)):
+        for j, (key, label) in enumerate(HUMAN_PAIRED_KEYS):
+            ax = axes[k, j]
+            xs, ys = [], []
+            for c in cells:
+                s, b = by.get((c, "sdhl")), by.get((c, "baseline"))
+                if s is None or b is None:
+                    continue
+                sv, bv = (s.get(key) or [None] * nf)[k], (b.get(key) or [None] * nf)[k]
+                if sv is not None and bv is not None:
+                    xs.append(bv)
+                    ys.append(sv)
+            ax.scatter(xs, ys, s=9, color=SDHL_COLOR, alpha=0.7)
+            if xs:
+                lo, hi = min(xs + ys), max(xs + ys)
+                ax.plot([lo, hi], [lo, hi], "k--", lw=0.8)
+                if key == "min_ttc":
+                    ax.set_xscale("log")
+                    ax.set_yscale("log")
+            ax.set_title(f"{label}, F{k + 1}")
+            ax.set_xlabel("baseline")
+            ax.set_ylabel("SDHL")
+    fig.suptitle("Human grid: SDHL against the baseline, one point per window (dashed: equal)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def draw_human_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]], out: Path,
+                       cells: list[dict[str, Any]], settle: float) -> list[Path]:
+    """Trajectories of the first two windows, the tree, the paired scatter, the headline (bars over a hundred
+    windows would not be readable)."""
+    figures: list[Path] = []
+    for c in cells[:2]:
+        series = {ctrl: {**details[(c["cell"], ctrl)]["series"], "seed": details[(c["cell"], ctrl)]["seed"]}
+                  for ctrl in ("sdhl", "baseline") if (c["cell"], ctrl) in details}
+        if series:
+            figures.append(fig_trajectories(series, c["label"], settle, out / f"fig_trajectories_{c['cell']}.png"))
+    tree_rec = next((r for r in details.values() if "tree" in r), None)
+    if tree_rec is not None:
+        tree = tree_rec["tree"]
+        label = cell_label({k: tree_rec.get(k) for k in ("case", "accel", "range", "pair", "window")})
+        figures.append(fig_tree(tree, f"SDHL scenario tree of follower 1 at t = {tree['t']:.1f} s, {label}",
+                                out / "fig_tree.png"))
+    if doc["runs"]:
+        figures.append(fig_human_paired(doc, out / "fig_human_paired.png"))
+    if doc["headline"]:
+        figures.append(fig_headline(doc, out / "fig_headline.png"))
+    return figures
+
+
+def _human_lines(doc: dict[str, Any]) -> list[str]:
+    """The human grid's own section: safety counts and the leader model's online prediction quality."""
+    chk = doc["checks"]
+    L = ["## Human grid: safety and prediction", "",
+         "| check | SDHL | baseline |", "|---|---|---|"]
+    s, b = chk.get("sdhl", {}), chk.get("baseline", {})
+
+    def row(name: str, fn: Any) -> None:
+        L.append(f"| {name} | {fn(s) if s else '–'} | {fn(b) if b else '–'} |")
+
+    row("windows with a follower collision", lambda c: f"{c['runs_with_collision']} of {c['runs']}")
+    row("solver failures (steps; windows with any)",
+        lambda c: f"{c.get('solver_failures', '–')} ({c.get('runs_with_solver_failures', '–')})")
+    row("windows with min TTC < 4 s", lambda c: f"{c.get('runs_min_ttc_below_4s', '–')}")
+    row("lowest minimum gap (m)", lambda c: f"{_fmt(c['min_gap_min'])} ({c['min_gap_min_at']['cell']})"
+        if c.get("min_gap_min_at") else "–")
+    row("contacts of the replayed leader with its recorded front car", lambda c: f"{c.get('leader_contacts', '–')}")
+    L.append("")
+    L += ["Leader prediction 1 s ahead, as follower 1's tree represents it after each step (mixture of the tree's "
+          "nodes, residual mass of shallow nodes extrapolated at held acceleration, moment-matched Gaussian; "
+          "docs/evaluation.md), scored against the recorded leader 1 s later; step-weighted over windows. The "
+          "baseline's one-branch tree is a point: only its RMSE is scored.", "",
+          "| score | SDHL speed | SDHL gap | baseline speed | baseline gap |", "|---|---|---|---|---|"]
+    ps, pb = s.get("prediction") or {}, b.get("prediction") or {}
+
+    def cell(p: dict[str, Any], score: str, var: str) -> str:
+        v = (p.get(score) or {}).get(var)
+        return _fmt(v)
+
+    for score, name in (("rmse_1s", "RMSE of the mean (m/s, m)"), ("nll_1s", "mean NLL (nats)"),
+                        ("nll_median_1s", "median NLL (nats)"), ("coverage50_1s", "inside central 50 %"),
+                        ("coverage90_1s", "inside central 90 %")):
+        L.append(f"| {name} | {cell(ps, score, 'v_leader')} | {cell(ps, score, 'radar_gap')} | "
+                 f"{cell(pb, score, 'v_leader')} | {cell(pb, score, 'radar_gap')} |")
+    if ps:
+        deg = ps.get("degenerate") or {}
+        L += ["", f"SDHL: {ps.get('scored_steps')} scored steps; the tree reached the 1 s horizon in "
+                  f"{_fmt(100 * ps['reached_horizon'] if ps.get('reached_horizon') is not None else None)} % of "
+                  f"them; spread below the 0.01 floor (a point prediction) in {deg.get('v_leader', '–')} (speed) and "
+                  f"{deg.get('radar_gap', '–')} (gap) steps."]
+    L.append("")
+    return L
+
+
 def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: dict[str, Any],
                   figures: list[Path], notes: Sequence[str]) -> list[str]:
     camp = doc["campaign"]
@@ -545,21 +658,27 @@ def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: d
     if camp.get("interrupted"):
         L += ["**The campaign was interrupted: the tables cover the finished runs only.**", ""]
 
-    L += ["## Headline: SDHL against the baseline, next to the paper", "",
-          "Relative change of each metric, SDHL vs baseline, in % of the baseline: the mean over cells of the "
-          "per-cell change, with a 95 % paired, stratified bootstrap interval over seeds.", "",
-          "| metric | paper | ours, all cells [95 % CI] | " + " | ".join(
-              g for g in ("case1", "case2") if doc["headline"] and g in doc["headline"][0]) + " | verdict |",
-          "|---|---|---|" + "---|" * sum(1 for g in ("case1", "case2") if doc["headline"] and g in doc["headline"][0])
-          + "---|"]
+    human = camp.get("grid") == "human"
+    groups = [g for g, v in (doc["headline"][0].items() if doc["headline"] else ())
+              if g != "all" and isinstance(v, dict) and "mean_pct" in v]
+    L += ["## Headline: SDHL against the baseline" + ("" if human else ", next to the paper"), "",
+          ("Relative change of each metric, SDHL vs baseline, in % of the baseline mean over windows (one "
+           "deterministic run per window and controller), with a 95 % paired bootstrap interval over windows; per "
+           "data set in the further columns." if human else
+           "Relative change of each metric, SDHL vs baseline, in % of the baseline: the mean over cells of the "
+           "per-cell change, with a 95 % paired, stratified bootstrap interval over seeds."), "",
+          "| metric | paper | ours, all cells [95 % CI] | " + " | ".join(groups) + " | verdict |",
+          "|---|---|---|" + "---|" * len(groups) + "---|"]
     for h in doc["headline"]:
-        extra = [f"{_pct(h[g]['mean_pct'])} {_ci_pct(h[g]['ci95_pct'])}" for g in ("case1", "case2") if g in h]
+        extra = [f"{_pct(h[g]['mean_pct'])} {_ci_pct(h[g]['ci95_pct'])}" for g in groups if g in h]
         v = h["verdict"]
         L.append(f"| {h['label']} | {h['paper']} | {_pct(h['all']['mean_pct'])} {_ci_pct(h['all']['ci95_pct'])} | "
                  + "".join(f"{e} | " for e in extra) + f"{v['direction']}"
                  + (f", {v['magnitude']}" if v["magnitude"] else "") + " |")
     L.append("")
 
+    if human:
+        L += _human_lines(doc)
     L += ["## Safety and the paper's qualitative claims", "",
           "| check | SDHL | baseline |", "|---|---|---|"]
     s, b = chk.get("sdhl", {}), chk.get("baseline", {})
@@ -661,12 +780,39 @@ def _settle_noise(details: dict[tuple[str, str], dict[str, Any]], settle: float)
     return {c: float(np.mean(v)) for c, v in out.items()}
 
 
+def human_notes(doc: dict[str, Any]) -> list[str]:
+    """What the human grid shows, from its own numbers."""
+    chk = doc["checks"]
+    lines = ["### What the human grid shows", ""]
+    worse = [h for h in doc["headline"] if h["verdict"]["direction"] == "sdhl worse"]
+    better = [h for h in doc["headline"] if h["verdict"]["direction"] == "sdhl better"]
+    if better:
+        lines.append("- SDHL better with 95 % confidence: " + "; ".join(
+            f"{h['label']} {_pct(h['all']['mean_pct'])}" for h in better) + ".")
+    if worse:
+        lines.append("- SDHL worse with 95 % confidence: " + "; ".join(
+            f"{h['label']} {_pct(h['all']['mean_pct'])}" for h in worse) + ".")
+    ps, pb = (chk.get("sdhl") or {}).get("prediction") or {}, (chk.get("baseline") or {}).get("prediction") or {}
+    rs, rb = ps.get("rmse_1s") or {}, pb.get("rmse_1s") or {}
+    if rs.get("v_leader") is not None and rb.get("v_leader") is not None:
+        lines.append(f"- The 1 s-ahead leader speed: the SDHL tree's mean is off by {_fmt(rs['v_leader'])} m/s RMS, "
+                     f"the baseline's held measured acceleration by {_fmt(rb['v_leader'])} m/s (gap: "
+                     f"{_fmt(rs.get('radar_gap'))} m against {_fmt(rb.get('radar_gap'))} m).")
+    cov = (ps.get("coverage90_1s") or {}).get("v_leader")
+    if cov is not None:
+        lines.append(f"- The tree's central 90 % interval of the leader speed holds the recorded speed 1 s later in "
+                     f"{100 * cov:.1f} % of the steps (a calibrated model: 90 %).")
+    return lines
+
+
 def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]] | None = None) -> list[str]:
     """Where SDHL is weaker than the paper says, and why our figures can differ from the paper's: written from the
     campaign's own numbers, so the text stays true when they change."""
     chk = doc["checks"]
     camp = doc["campaign"]
     settle = float(camp["settle"])
+    if camp.get("grid") == "human":
+        return human_notes(doc)
     lines = ["### Where SDHL does worse than the paper reports", ""]
     gaps = _cell_means(doc, "min_gap.min")
     if gaps:

@@ -21,15 +21,18 @@ from .common import add_build_dir, add_driver_params, add_json, config_from_args
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     from hil_sim.evaluate import DEFAULT_SEEDS, DEFAULT_TREE_SIZES, DEFAULT_WORKERS, GRIDS
+    from hil_sim.replay import DEFAULT_HUMAN_WINDOW
 
     p = sub.add_parser("evaluate", help="the paper's grid (or real-data replays) for SDHL and the baseline: "
                                         "metrics.json, report.md, figures")
     p.add_argument("--grid", choices=GRIDS, default="paper",
-                   help="paper: Table 1 (Case 1 and 2, 18 cells); replay: real front-vehicle speeds from --data")
+                   help="paper: Table 1 (Case 1 and 2, 18 cells); replay: real front-vehicle speeds from --data; "
+                        "human: the platoon leader replays recorded human followers from --data")
     p.add_argument("--cells", default=None, metavar="IDS",
                    help="comma-separated cell ids to run (default: the whole grid), e.g. case1_a2_r2,case2_a-6_r5")
-    p.add_argument("--seeds", type=int, default=DEFAULT_SEEDS,
-                   help=f"Monte Carlo runs of the human leader per cell and controller (default {DEFAULT_SEEDS})")
+    p.add_argument("--seeds", type=int, default=None,
+                   help=f"Monte Carlo runs of the human leader per cell and controller (default {DEFAULT_SEEDS}; "
+                        "the human grid is deterministic: 1)")
     p.add_argument("--out", type=Path, default=Path("build") / "eval", help="output folder (default build/eval)")
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="run on this existing Dask distributed scheduler instead of the local process pool")
@@ -40,7 +43,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=None,
                    help="simulated seconds per run, settle included (default 60; replay: the window, capped by this)")
     p.add_argument("--data", type=Path, nargs="+", default=None,
-                   help="replay: pair CSV files or folders (default ../shared/data beside the checkout)")
+                   help="replay, human: pair CSV files (pair_id,t,v_leader,a_leader,v_follower,a_follower,gap) or "
+                        "folders (default ../shared/data beside the checkout; human: its human-follower files)")
+    p.add_argument("--pairs", default=None, metavar="IDS",
+                   help="human: pair ids to run, e.g. 2-4,6-8,46-165 (default: every pair in --data)")
+    p.add_argument("--window", type=float, default=DEFAULT_HUMAN_WINDOW, metavar="S",
+                   help=f"human: cut longer records into windows of S seconds (default {DEFAULT_HUMAN_WINDOW:g})")
+    p.add_argument("--followers", type=int, default=2, help="automated followers, 1..8 (default 2)")
     p.add_argument("--profile", type=Path, default=None, metavar="FILE",
                    help="`sdhl profile --json` output for the computation-time figure (default: measure here)")
     p.add_argument("--tree-sizes", default=",".join(str(n) for n in DEFAULT_TREE_SIZES),
@@ -67,8 +76,16 @@ def _sizes(text: str) -> list[int]:
 def _check_args(args: argparse.Namespace) -> None:
     from hil_sim.profiles import DEFAULT_SETTLE
 
+    from hil_sim.evaluate import DEFAULT_SEEDS
+
+    if args.seeds is None:
+        args.seeds = 1 if args.grid == "human" else DEFAULT_SEEDS
     if args.seeds < 1:
         raise ConfigError("--seeds", f"must be >= 1, got {args.seeds}")
+    if not 1 <= args.followers <= 8:
+        raise ConfigError("--followers", f"must be in 1..8, got {args.followers}")
+    if args.pairs is not None and args.grid != "human":
+        raise ConfigError("--pairs", "only the human grid takes --pairs (the replay grid has fixed windows)")
     if args.workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
     if args.duration is not None and not args.duration > DEFAULT_SETTLE + 1.0:
@@ -80,6 +97,42 @@ def _check_args(args: argparse.Namespace) -> None:
         from hil_sim.evaluate import check_scheduler_address
 
         check_scheduler_address(args.scheduler)
+
+
+def _human_files(paths: list[Path] | None) -> list[Path]:
+    """``--data`` for the human grid: files as given; a folder gives its human-follower files (the ZalaZone
+    followers drove on ACC)."""
+    from hil_sim.eval_replay import default_data_dir
+
+    human = ("ngsim_i80_precise_pairs.csv", "openacc_astazero_human_pairs.csv")
+    files: list[Path] = []
+    for p in paths or [default_data_dir()]:
+        if p.is_dir():
+            found = [p / name for name in human if (p / name).exists()]
+            if not found:
+                raise ConfigError("--data", f"{p} holds none of {', '.join(human)}")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise ConfigError("--data", f"{p} does not exist")
+    return files
+
+
+def _cells(args: argparse.Namespace) -> list[Any]:
+    from hil_sim import evaluate as ev
+
+    if args.grid == "human":
+        from hil_sim.calib_data import parse_pair_ids
+        from hil_sim.replay import load_human_windows
+
+        ids = None if args.pairs is None else parse_pair_ids(args.pairs)
+        return ev.human_cells(load_human_windows(_human_files(args.data), ids, args.window))
+    if args.grid == "replay":
+        from hil_sim.eval_replay import load_traces
+
+        return ev.replay_cells(load_traces(args.data))
+    return ev.paper_cells()
 
 
 def _solver_dir(config: Any, build_dir: Path) -> Path:
@@ -186,17 +239,12 @@ def run(args: argparse.Namespace) -> int:
     profile = ev.load_profile(args.profile) if args.profile is not None else None
     config = config_from_args(args, controller="sdhl")
     build_dir = _solver_dir(config, args.build_dir)
-    if args.grid == "replay":
-        from hil_sim.eval_replay import load_traces
-
-        cells = ev.replay_cells(load_traces(args.data))
-    else:
-        cells = ev.paper_cells()
-    cells = ev.select_cells(cells, None if args.cells is None else
+    cells = ev.select_cells(_cells(args), None if args.cells is None else
                             [c.strip() for c in args.cells.split(",") if c.strip()], args.grid)
     solvers = _ensure_solvers(config, build_dir, not args.no_generate)
     settings = ev.Settings(config=config, build_dir=str(build_dir.resolve()), duration=args.duration,
-                           tree_cell=ev.tree_cell_id(cells), solver_digests=ev.solver_digests(config, build_dir))
+                           n_followers=args.followers, tree_cell=ev.tree_cell_id(cells),
+                           solver_digests=ev.solver_digests(config, build_dir))
     specs = ev.plan(cells, list(range(args.seeds)))
     store = ev.RunStore(args.out)
     pool = ev.DaskPool(args.scheduler, args.connect_timeout) if args.scheduler else ev.LocalPool(args.workers)
@@ -244,6 +292,7 @@ def run(args: argparse.Namespace) -> int:
         "headline": [{"metric": h["key"], "paper": h["paper"], "ours_pct": h["all"]["mean_pct"],
                       "ci95_pct": h["all"]["ci95_pct"], **h["verdict"]} for h in doc["headline"]],
         "collisions": {c: v["runs_with_collision"] for c, v in doc["checks"].items()},
+        "solver_failures": {c: v["solver_failures"] for c, v in doc["checks"].items()},
     }
     if args.json:
         print_json(summary)
@@ -254,7 +303,7 @@ def run(args: argparse.Namespace) -> int:
         for h in summary["headline"]:
             print(f"  {h['metric']:<26} paper {h['paper']:<15} ours {fmt_pct(h['ours_pct'])} "
                   f"{fmt_pct_ci(h['ci95_pct'])}  ({h['direction']})")
-        print(f"  collisions (runs): {summary['collisions']}")
+        print(f"  collisions (runs): {summary['collisions']}  solver failures (steps): {summary['solver_failures']}")
         print(f"report: {written['report']}  metrics: {summary['metrics']}")
     if outcome.interrupted:
         print(f"sdhl evaluate: interrupted; {len(outcome.records)}/{len(specs)} runs saved in {store.dir}; "
