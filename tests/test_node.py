@@ -385,3 +385,82 @@ def test_realtime_runner_uses_absolute_deadlines_and_counts_misses(build_dir):
     # absolute deadlines: after the overrun, the runner catches up instead of drifting by 150 ms
     assert send_times[-1] - 6 * PERIOD < PERIOD
     assert sum(stats.histogram) == 7
+
+
+# --- the safety layer in the node (issue 13) ---------------------------------------------------------------------
+
+
+def closing_frames(enc: can_dbc.Encoder, v: float = 25.0, gap: float = 20.0, closing: float = 3.0,
+                   a_lead: float = -8.0, leader: bool = True) -> list[can.Message]:
+    """Follower 1 at ``v``, ``gap`` m behind a leader ``closing`` m/s slower that brakes at ``a_lead`` (consistent
+    positions and range rates, so the plausibility checks accept every frame)."""
+    L = SdhlConfig().vehicle.vehicle_length
+    v_l = v - closing
+    out = [enc.encode(EgoSensors(1, v, 0.0, gap)), enc.encode(EgoRangeRate(1, -closing)),
+           enc.encode(VehiclePosition(1, 1000.0))]
+    if leader:
+        out += [enc.encode(LeaderState(v_l, a_lead)), enc.encode(LeaderRadar(30.0, 0.0)),
+                enc.encode(LeaderPosition(1000.0 + gap + L))]
+    return out
+
+
+@pytest.mark.parametrize("leader", [True, False], ids=["sdhl", "acc"])
+def test_safety_layer_brakes_below_the_comfort_bound_when_only_that_is_safe(build_dir, leader):
+    """25 m/s, 20 m behind a car 3 m/s slower: -5 m/s^2 cannot be certified; the layer commands about -7.77, in
+    SDHL and in ACC alike, rounded down to the bus's step, and counts it. Without it the command stays in
+    the comfort bounds (and is not safe)."""
+    on = ControllerNode(follower_index=1, build_dir=build_dir)
+    off = ControllerNode(follower_index=1, build_dir=build_dir, safety=False)
+    frames = closing_frames(can_dbc.Encoder(), leader=leader)
+    feed(on, frames, 0)
+    feed(off, frames, 0)
+    cmd_on = outputs(on.tick(0))[AccelCommand]
+    cmd_off = outputs(off.tick(0))[AccelCommand]
+    assert cmd_on.mode == cmd_off.mode == (Mode.SDHL if leader else Mode.ACC)
+    d = on.last_safety
+    assert d is not None and d.intervened and d.reason.value == "emergency" and d.certified
+    assert -9.0 < cmd_on.accel < -5.0
+    assert cmd_on.accel <= d.u + 1e-9  # rounded toward braking, never up
+    assert abs(cmd_on.accel * 100 - round(cmd_on.accel * 100)) < 1e-6
+    assert on.last_command == pytest.approx(cmd_on.accel)  # what the next step's shaper starts from
+    assert on.stats.safety_interventions == 1 and on.stats.safety_emergency == 1
+    assert sum(on.stats.safety_reasons.values()) == 1
+    assert -5.0 <= cmd_off.accel <= 3.0  # a controller without the layer keeps its comfort bounds
+    assert off.last_safety is None and off.stats.safety_interventions == 0
+    # the worst case the layer certifies against: the comfort command does not keep d0, the layer's does
+    assert on.safety.slack(cmd_off.accel, 20.0, 25.0, 0.0, 22.0, u_prev=0.0) < 0.0
+    assert on.safety.slack(cmd_on.accel, 20.0, 25.0, 0.0, 22.0, u_prev=0.0) >= 0.0
+
+
+def test_safety_layer_is_silent_in_steady_following_and_broadcasts_its_command(build_dir):
+    node = ControllerNode(follower_index=2, build_dir=build_dir)
+    p = Platoon(2)
+    for n in range(30):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    assert node.stats.safety_interventions == 0 and node.stats.safety_skipped == 0
+    assert node.stats.safety_min_slack > 1.0  # certified with room at 17 m/s, 15 m
+    # an emergency command is in the plan the car behind receives, and that car accepts it
+    behind = ControllerNode(follower_index=2, build_dir=build_dir)
+    enc = can_dbc.Encoder()
+    plan = enc.encode(VehiclePlan(1, (-8.95, -9.0, -9.0)))
+    behind.on_frame(plan, 0)
+    assert behind.stats.rejected == {} and behind.stats.accepted == 1
+
+
+def test_safety_layer_skips_without_fresh_ego_sensors_and_counts_it(build_dir):
+    node = ControllerNode(follower_index=2, build_dir=build_dir)
+    p = Platoon(2)
+    for n in range(3):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    for n in range(3, 10):  # ego frames stop: STOP mode, nothing current to certify with
+        feed(node, p.leader() + p.predecessor(), n * PERIOD)
+        out = outputs(node.tick(n * PERIOD))
+    assert out[AccelCommand].mode == Mode.STOP and out[AccelCommand].accel >= -5.0
+    assert node.stats.safety_skipped >= 5 and node.stats.safety_interventions == 0
+
+
+def test_safety_parameter_is_checked(build_dir):
+    with pytest.raises(ConfigError, match="safety"):
+        ControllerNode(follower_index=1, build_dir=build_dir, safety="on")  # type: ignore[arg-type]
