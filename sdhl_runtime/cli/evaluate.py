@@ -50,6 +50,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--window", type=float, default=DEFAULT_HUMAN_WINDOW, metavar="S",
                    help=f"human: cut longer records into windows of S seconds (default {DEFAULT_HUMAN_WINDOW:g})")
     p.add_argument("--followers", type=int, default=2, help="automated followers, 1..8 (default 2)")
+    p.add_argument("--safety", choices=("on", "off"), default="on",
+                   help="the nodes' safety layer (default on; the hard grid runs every cell with it on and off)")
     p.add_argument("--profile", type=Path, default=None, metavar="FILE",
                    help="`sdhl profile --json` output for the computation-time figure (default: measure here)")
     p.add_argument("--tree-sizes", default=",".join(str(n) for n in DEFAULT_TREE_SIZES),
@@ -128,6 +130,10 @@ def _cells(args: argparse.Namespace) -> list[Any]:
 
         ids = None if args.pairs is None else parse_pair_ids(args.pairs)
         return ev.human_cells(load_human_windows(_human_files(args.data), ids, args.window))
+    if args.grid == "hard":
+        from hil_sim.hard import hard_cells
+
+        return hard_cells()
     if args.grid == "replay":
         from hil_sim.eval_replay import load_traces
 
@@ -244,7 +250,7 @@ def run(args: argparse.Namespace) -> int:
     solvers = _ensure_solvers(config, build_dir, not args.no_generate)
     settings = ev.Settings(config=config, build_dir=str(build_dir.resolve()), duration=args.duration,
                            n_followers=args.followers, tree_cell=ev.tree_cell_id(cells),
-                           solver_digests=ev.solver_digests(config, build_dir))
+                           solver_digests=ev.solver_digests(config, build_dir), safety=args.safety == "on")
     specs = ev.plan(cells, list(range(args.seeds)))
     store = ev.RunStore(args.out)
     pool = ev.DaskPool(args.scheduler, args.connect_timeout) if args.scheduler else ev.LocalPool(args.workers)
@@ -272,17 +278,23 @@ def run(args: argparse.Namespace) -> int:
           f"alpha {config.driver.alpha:g}, sigma0 {config.driver.sigma0:g}, {config.driver.intervals} intervals)",
         "cells": [{"cell": c.id, **c.describe(), "note": c.note} for c in cells],
         "tree_cell": settings.tree_cell, "tree_time": settings.tree_time, "code": _code_version(),
-        "invocations": invocations,
+        "invocations": invocations, "safety": "on and off per cell" if args.grid == "hard" else args.safety,
     }
     compute = profile
-    if compute is None and outcome.records and not outcome.interrupted:
+    if compute is None and outcome.records and not outcome.interrupted and args.grid != "hard":
         compute = _compute_time(args, config, build_dir, outcome.records, specs)
     doc = ev.document(specs, outcome, campaign, compute)
     ev.write_json_atomic(args.out / "metrics.json", doc)
     written: dict[str, Any] = {"report": None, "figures": []}
     if outcome.records and not outcome.interrupted:  # an interrupted campaign is left quickly: no figures
         details = ev.details(specs, outcome.records)
-        written = write_report(doc, details, args.out, notes=setup_notes(doc, details), figures=not args.no_figures)
+        if args.grid == "hard":
+            from hil_sim.hard import write_hard_report
+
+            written = write_hard_report(doc, args.out)
+        else:
+            written = write_report(doc, details, args.out, notes=setup_notes(doc, details),
+                                   figures=not args.no_figures)
 
     summary = {
         "out": str(args.out), "metrics": str(args.out / "metrics.json"), **written,
@@ -294,6 +306,10 @@ def run(args: argparse.Namespace) -> int:
         "collisions": {c: v["runs_with_collision"] for c, v in doc["checks"].items()},
         "solver_failures": {c: v["solver_failures"] for c, v in doc["checks"].items()},
     }
+    if args.grid == "hard":
+        from hil_sim.hard import summary as hard_summary
+
+        summary["hard"] = hard_summary(doc)
     if args.json:
         print_json(summary)
     else:
