@@ -7,6 +7,14 @@ if [ ! -x .venv/bin/python ]; then
   python3 -m venv .venv
 fi
 .venv/bin/python -m pip install -q --disable-pip-version-check -e ".[test]"
+# Cross toolchains and the user-mode emulator for tests/test_targets.py (aarch64 under qemu, Cortex-M7); installed
+# here, so those tests must not skip.
+if ! command -v aarch64-linux-gnu-gcc >/dev/null || ! command -v arm-none-eabi-gcc >/dev/null \
+    || ! command -v qemu-aarch64 >/dev/null; then
+  apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq gcc-aarch64-linux-gnu \
+    libc6-dev-arm64-cross qemu-user gcc-arm-none-eabi binutils-arm-none-eabi libnewlib-arm-none-eabi >/dev/null
+fi
+export SDHL_REQUIRE_TARGETS=1
 .venv/bin/sdhl generate
 .venv/bin/python -m pytest -q -m "not vcan" "$@"
 # The full state corpus (>= 10^6 closed-loop and kink-sweep states, every one solved, a sample against Clarabel,
