@@ -91,46 +91,105 @@ class LockstepRunner:
 
 
 class RealtimeRunner:
-    """A node on a live bus, paced by absolute deadlines of ``clock`` (monotonic ns)."""
+    """A node on a live bus, paced by absolute deadlines of ``clock`` (monotonic ns).
+
+    Period ``n`` is the window ``(D(n-1), D(n)]`` with ``D(n) = t0 + n * period``: the deadlines are absolute, so a
+    slow step does not shift the later ones. The step runs at ``D(n)``, or, with ``trigger_id``, as soon as that
+    frame arrives inside the window (the last sensor frame the plant sends for this follower: the command then
+    follows its inputs by the compute time instead of by an arbitrary phase); ``D(n)`` is then the latest time it
+    may run. A trigger outside the middle half of its window re-anchors the grid so that the deadlines fall half
+    a period after the triggers (``timing.resyncs``): the node follows the plant's phase, and a trigger jittering
+    across a window edge does not make every other window untriggered. A step is a deadline miss when it
+    computes longer than the budget or its frames go out more than the budget after ``D(n)``. A step that
+    starts more than a period after its deadline skips the windows it lost (``timing.late_starts`` counts them)
+    instead of sending a burst of catch-up commands.
+
+    ``stop`` (set by a signal handler, say) ends the run within one receive timeout (at most 10 ms); frames from
+    ``extra()`` (a heartbeat) are sent after the node's own each step. Waiting happens in ``bus.recv``, so an
+    injected clock and a fake bus test the timing logic without waiting.
+    """
 
     def __init__(self, node: ControllerNode, bus: can.BusABC, period_ns: int | None = None,
-                 budget_ns: int = 10_000_000, clock: Callable[[], int] = time.monotonic_ns) -> None:
+                 budget_ns: int = 10_000_000, clock: Callable[[], int] = time.monotonic_ns,
+                 trigger_id: int | None = None) -> None:
         self.node = node
         self.bus = bus
         self.period_ns = period_ns or node.timing.period_ns
         self.clock = clock
+        self.trigger_id = trigger_id
         self.timing = TimingStats(budget_ns)
+        self.stop = False
+        self.resyncs = 0
+        self.triggered_steps = 0
+        self.trigger_to_send_ns: list[int] = []  # per triggered step: trigger frame in -> last frame out
 
-    def run(self, n_steps: int, on_step: Callable[[int, list[can.Message]], None] | None = None) -> TimingStats:
+    def run(self, n_steps: int | None, on_step: Callable[[int, list[can.Message]], None] | None = None,
+            extra: Callable[[], list[can.Message]] | None = None) -> TimingStats:
+        """Run ``n_steps`` periods (``None``: until ``stop`` is set)."""
         gc.collect()
         gc.freeze()  # long-lived objects out of the cyclic collector: no full-heap pauses inside a period
         try:
-            return self._run(n_steps, on_step)
+            return self._run(n_steps, on_step, extra)
         finally:
             gc.unfreeze()
 
-    def _run(self, n_steps: int, on_step: Callable[[int, list[can.Message]], None] | None) -> TimingStats:
+    def _receive(self, deadline: int, not_before: int | None = None) -> int | None:
+        """Take frames as they come until ``deadline``, each stamped with its own arrival time; stop early at the
+        trigger frame and return its arrival time. A trigger before ``not_before`` is taken as a frame only: it
+        came in a burst with the one just stepped on (a backlog after a stall), not a period later."""
+        while not self.stop:
+            now = self.clock()
+            if now >= deadline:
+                return None
+            msg = self.bus.recv(timeout=min((deadline - now) / 1e9, 0.01))
+            if msg is None:
+                continue
+            at = self.clock()
+            self.node.on_frame(msg, at)
+            if self.trigger_id is not None and msg.arbitration_id == self.trigger_id \
+                    and (not_before is None or at >= not_before):
+                return at
+        return None
+
+    def _run(self, n_steps: int | None, on_step: Callable[[int, list[can.Message]], None] | None,
+             extra: Callable[[], list[can.Message]] | None) -> TimingStats:
+        period = self.period_ns
+        budget = self.timing.budget_ns
         t0 = self.clock()
-        for n in range(n_steps):
-            deadline = t0 + n * self.period_ns
-            # Between deadlines, receive frames as they come, each stamped with its own arrival time.
-            while True:
-                now = self.clock()
-                if now >= deadline:
-                    break
-                msg = self.bus.recv(timeout=min((deadline - now) / 1e9, 0.01))
-                if msg is not None:
-                    self.node.on_frame(msg, self.clock())
+        n = 0
+        pending: int | None = None  # a trigger that came after the step of its window ran: the next window's
+        while (n_steps is None or n < n_steps) and not self.stop:
+            deadline = t0 + n * period
+            trigger_at = pending if pending is not None else self._receive(deadline)
+            pending = None
+            if self.stop:
+                break
+            if trigger_at is not None and not period // 4 <= trigger_at - (deadline - period) <= 3 * period // 4:
+                t0 = trigger_at + period // 2 - n * period  # this window now ends half a period after its trigger
+                deadline = t0 + n * period
+                self.resyncs += 1
             start = self.clock()
-            if start > deadline + self.period_ns:
-                self.timing.late_starts += 1
+            if start > deadline + period:
+                lost = (start - deadline) // period
+                self.timing.late_starts += lost
+                n += lost
+                deadline = t0 + n * period
             out = self.node.tick(start)
             for msg in out:
                 self.bus.send(msg)
             end = self.clock()
-            # the command must be out within the budget after the deadline, and before the next period
-            missed = end - deadline > self.timing.budget_ns or end > deadline + self.period_ns
-            self.timing.record(end - start, missed)
+            if extra is not None:
+                for msg in extra():
+                    self.bus.send(msg)
+            self.timing.record(end - start, end - start > budget or end - deadline > budget)
+            if trigger_at is not None:
+                self.triggered_steps += 1
+                self.trigger_to_send_ns.append(end - trigger_at)
             if on_step is not None:
                 on_step(n, out)
+            if trigger_at is not None:
+                # the step ran early, on its trigger: the rest of the window is spent receiving; a second trigger
+                # in it (half a period or more later) belongs to the next window, which is re-anchored on it
+                pending = self._receive(deadline, not_before=trigger_at + period // 2)
+            n += 1
         return self.timing

@@ -23,6 +23,8 @@ SUBCOMMANDS: dict[str, str] = {
     "evaluate": "evaluate",
     "calibrate": "calibrate",
     "campaign": "campaign",
+    "node": "node",
+    "plant": "plant",
 }
 
 
