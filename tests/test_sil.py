@@ -213,3 +213,95 @@ def test_sil_rebuilds_a_stale_solver_or_refuses_with_no_generate(build_dir, tmp_
     assert rebuilt.returncode == 0, rebuilt.stderr
     manifest = json.loads((tmp_path / "b" / "sdhl_n50" / "manifest.json").read_text())
     assert manifest["params"]["driver"]["v0"] == 20.5
+
+
+# --- the safety layer in the loop (issue 13) ---------------------------------------------------------------------
+
+
+def _emergency_stop(build_dir, controller, accel, safety, v=30.0, settle=10.0):
+    """The leader stops from ``v`` at ``accel`` 0.8 s after the background HV does (hil_sim.hard's scripted leader):
+    the followers start 15 m apart, as in the issue's replay that ended 30 m inside the leader."""
+    from hil_sim.hard import ScriptedLeader, _brake_profile
+
+    duration = settle + v / -accel + 12.0
+    cfg = SdhlConfig()
+    hv = _brake_profile(v, accel, settle, duration)
+    leader = _brake_profile(v, accel, settle + 0.8, duration)
+    n = round(duration / cfg.vehicle.dt)
+
+    def hook(world):
+        world.leader = ScriptedLeader(leader, cfg.vehicle.dt, n)
+
+    opts = SilOptions(profile=hv, controller=controller, duration=duration, build_dir=build_dir, seed=0,
+                      leader_gap=v + 6.0, world_hook=hook, safety=safety)
+    run = SilRun(opts)
+    return run, run.run()
+
+
+@pytest.mark.parametrize("controller", ["sdhl", "baseline"])
+@pytest.mark.parametrize("accel", [-8.5, -9.0])
+def test_emergency_stop_from_30_collides_without_the_layer_not_with_it(build_dir, controller, accel):
+    d0 = 2.0
+    run_off, off = _emergency_stop(build_dir, controller, accel, safety=False)
+    assert any(c.rear >= 2 for c in run_off.world.collisions)  # -5 m/s^2 of comfort braking is not enough
+    assert off.metrics["safety"] == "off" and off.metrics["safety_interventions"] == [0, 0]
+    run_on, on = _emergency_stop(build_dir, controller, accel, safety=True)
+    m = on.metrics
+    assert [c for c in run_on.world.collisions if c.rear >= 2] == []
+    traj = run_on.world.trajectories()
+    gaps = traj.gap[:, 2:]
+    assert float(np.min(gaps)) >= d0 - 1e-6  # the guarantee: never below d0, standstill included
+    assert float(np.min(traj.a[:, 2:])) < -5.0  # it took the emergency capacity to get there
+    assert float(np.min(traj.u[:-1, 2:])) >= -9.0 - 1e-9
+    assert m["safety"] == "on" and min(m["safety_interventions"]) > 0 and min(m["safety_emergency_steps"]) > 0
+    assert all(s is not None and s >= 0.0 for s in m["safety_min_slack"])
+    assert m["commands_out_of_bounds"] == 0 and m["commands_checked"] > 0
+    assert all(f.clipped_commands == 0 for f in run_on.world.followers)  # the plant executed every command
+    assert traj.v[-1, 2:].max() < 0.05 and float(np.min(traj.gap[-1, 2:])) >= d0 - 1e-6
+
+
+def test_commands_below_a_min_count_out_of_bounds_unless_the_layer_set_them(build_dir):
+    """The SIL's bounds check: [a_emergency, a_max] for a command the layer set, [a_min, a_max] for any other."""
+    run, _ = _emergency_stop(build_dir, "baseline", -9.0, safety=True)
+    assert run.commands_out_of_bounds == []
+    run._layer_set = {1: False, 2: False}  # noqa: SLF001 - as if the layer had not set them
+    enc = can_dbc.Encoder()
+    run._take_commands([enc.encode(can_dbc.AccelCommand(1, -7.0, can_dbc.Mode.SDHL))], set())  # noqa: SLF001
+    assert len(run.commands_out_of_bounds) == 1
+
+
+@pytest.mark.parametrize("controller", ["sdhl", "baseline"])
+def test_platoon_stops_at_least_d0_behind_and_restarts_smoothly(build_dir, controller):
+    """Stop-and-go to standstill: the background HV brakes at -3 m/s^2 to a stop, stands 8 s, pulls away to
+    12 m/s; the leader repeats it a human reaction later. Every follower stands >= d0 behind its predecessor, then
+    follows again: it moves off within 3 s of its predecessor, without exceeding the comfort bounds or a jerk of
+    10 m/s^3, and is back at speed at the end."""
+    from hil_sim.hard import STANDSTILL_SPEED, hard_cells
+
+    cell = next(c for c in hard_cells(["stop_and_go"]) if c.safety)
+    settle, cfg = 10.0, SdhlConfig()
+    duration = cell.natural_duration(settle)
+    extra = cell.sil_extras(0, settle, duration, cfg)
+    run = SilRun(SilOptions(profile=cell.profile(duration, settle), controller=controller, duration=duration,
+                            build_dir=build_dir, seed=0, metrics_t_start=settle, **extra))
+    res = run.run()
+    traj = run.world.trajectories()
+    dt = cfg.vehicle.dt
+    assert [c for c in run.world.collisions if c.rear >= 2] == []
+    for k in (1, 2):
+        i = traj.follower(k)
+        standing = (traj.v[:, i] < STANDSTILL_SPEED) & (traj.v[:, i - 1] < STANDSTILL_SPEED)
+        assert standing.sum() * dt > 3.0, "the platoon came to a standstill"
+        assert float(np.min(traj.gap[standing, i])) >= 2.0  # d0
+        assert float(np.min(traj.gap[:, i])) >= 2.0
+        # moves off after its predecessor, not long after
+        stood = np.arange(traj.t.size) > np.flatnonzero(standing)[0]
+        pred_go = np.flatnonzero((traj.v[:, i - 1] > 0.5) & stood)[0]
+        own_go = np.flatnonzero((traj.v[:, i] > 0.5) & stood)[0]
+        assert 0 <= (own_go - pred_go) * dt <= 3.0
+        after = slice(pred_go, None)
+        assert float(np.max(traj.a[after, i])) <= cfg.vehicle.a_max + 1e-9
+        jerk = np.abs(np.diff(traj.a[after, i])) / dt
+        assert float(np.max(jerk)) <= 10.0
+        assert traj.v[-1, i] > 10.0
+    assert res.metrics["commands_out_of_bounds"] == 0
