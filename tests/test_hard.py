@@ -1,0 +1,137 @@
+"""``sdhl evaluate --grid hard`` (issue 13): the scenario catalogue, the cut-in radar target, the scripted leader, and a
+small campaign through the CLI with its JSON contract and report."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil_sim import hard
+from hil_sim.hard import SCENARIOS, CutIn, HardCell, ScriptedLeader, hard_cells
+from hil_sim.world import FollowerSensors
+from sdhl_runtime.config import SdhlConfig
+
+from _solvers import ROOT, ensure
+
+SDHL = str(Path(sys.executable).with_name("sdhl"))
+CELLS = "hard_hv_stop_v30_a9_on,hard_hv_stop_v30_a9_off"
+
+
+@pytest.fixture(scope="module")
+def build_dir() -> Path:
+    ensure(SdhlConfig(controller="baseline"))
+    return ensure(SdhlConfig())
+
+
+def test_every_scenario_of_the_issue_is_in_the_grid_with_the_layer_on_and_off() -> None:
+    names = {s.name for s in SCENARIOS}
+    for needed in ("hv_stop_v17_a8", "hv_stop_v17_a9", "hv_stop_v30_a8", "hv_stop_v30_a9", "late_brake_r1",
+                   "late_brake_r1.5", "cutin_f1_g5", "cutin_f1_g10", "cutin_f2_g7", "frame_loss_d1",
+                   "frame_loss_d3", "stop_and_go", "lag08_case2"):
+        assert needed in names
+    cells = hard_cells()
+    ids = [c.id for c in cells]
+    assert len(ids) == len(set(ids)) == 2 * len(SCENARIOS)
+    for s in SCENARIOS:
+        pair = [c for c in cells if c.scenario == s.name]
+        assert sorted(c.safety for c in pair) == [False, True]
+    cell = HardCell("hard", scenario="hv_stop_v30_a9", safety=False)
+    assert cell.describe()["safety"] == "off" and cell.describe()["case"] == "hard"
+    assert cell.fingerprint_data() != HardCell("hard", scenario="hv_stop_v30_a9").fingerprint_data()
+
+
+def test_scenario_details_hold_what_they_say() -> None:
+    cfg, settle = SdhlConfig(), 10.0
+    cell = next(c for c in hard_cells(["hv_stop_v30_a9"]) if c.safety)
+    duration = cell.natural_duration(settle)
+    hv = cell.profile(duration, settle)
+    assert hv.initial_speed == 30.0 and hv.speed(duration) == 0.0 and hv.accel(settle + 0.1) == -9.0
+    extra = cell.sil_extras(3, settle, duration, cfg)
+    assert extra["safety"] is True and extra["leader_gap"] == pytest.approx(30.0 * 1.0 + 6.0)
+
+    class _World:
+        leader = None
+
+    w = _World()
+    extra["world_hook"](w)
+    lead = w.leader
+    assert isinstance(lead, ScriptedLeader)
+    speeds = []
+    for _ in range(round(duration / cfg.vehicle.dt)):
+        lead.step(0.0)
+        speeds.append(lead.speed)
+    react = (np.flatnonzero(np.diff(speeds) < 0)[0]) * cfg.vehicle.dt - settle
+    assert 0.6 - 0.11 <= react <= 1.0 + 0.11  # the drawn reaction time
+    assert speeds[-1] == 0.0 and min(np.diff(speeds)) / cfg.vehicle.dt >= -9.0 - 1e-9
+    late = next(c for c in hard_cells(["late_brake_r1.5"]) if not c.safety)
+    assert late.sil_extras(0, settle, late.natural_duration(settle), cfg)["safety"] is False
+    lossy = next(c for c in hard_cells(["frame_loss_d3"]) if c.safety)
+    sched = lossy.sil_extras(0, settle, lossy.natural_duration(settle), cfg)["faults"]
+    (f,) = sched.faults
+    assert f.kind == "drop" and f.end - f.start == pytest.approx(3.0) and f.matches("LeaderState")
+    lag = next(c for c in hard_cells(["lag08_case2"]) if c.safety)
+    assert lag.sil_extras(0, settle, 40.0, cfg)["plant_tau_a"] == 0.8
+
+
+def test_cut_in_car_replaces_the_radar_target_and_is_tracked() -> None:
+    cut = CutIn(k=1, t_c=10.0, gap=5.0, speed=12.0, length=4.5)
+    before = FollowerSensors(position=100.0, speed=17.0, accel=0.0, radar_gap=15.0, radar_range_rate=0.0)
+    assert cut(9.9, 1, before) is before  # nothing before the cut-in
+    assert cut(10.0, 2, before) is before  # nor for another follower
+    seen = cut(10.0, 1, before)
+    assert seen.radar_gap == pytest.approx(5.0) and seen.radar_range_rate == pytest.approx(-5.0)
+    later = FollowerSensors(position=100.0 + 17.0, speed=17.0, accel=0.0, radar_gap=15.0, radar_range_rate=0.0)
+    seen = cut(11.0, 1, later)  # 1 s later: the follower gained 5 m
+    assert seen.radar_gap == pytest.approx(0.0) and cut.gaps[-1] == pytest.approx(0.0)
+    metrics = {"min_gap": [15.0, 15.0], "min_ps": [1.0, 1.0], "max_inverse_ttc": [0.0, 0.0],
+               "collisions": [0, 0], "collisions_detail": []}
+    hard._merge_cutin(metrics, cut, 10.0)
+    assert metrics["min_gap"][0] == pytest.approx(0.0) and metrics["collisions"] == [1, 0]
+    assert metrics["collisions_detail"] == [{"t": 11.0, "front": "cutin", "rear": 2}]
+
+
+def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([SDHL, "evaluate", *args], capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+
+
+def test_small_hard_campaign_through_the_cli(build_dir: Path, tmp_path: Path) -> None:
+    """Two cells (the 30 m/s, -9 m/s^2 emergency stop with the layer on and off), one seed, both controllers."""
+    out = tmp_path / "hard"
+    proc = run_cli("--grid", "hard", "--cells", CELLS, "--seeds", "1", "--out", str(out), "--build-dir",
+                   str(build_dir), "--no-progress", "--json")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["runs_planned"] == summary["runs_finished"] == 4 and summary["runs_failed"] == 0
+    doc = json.loads((out / "metrics.json").read_text())
+    assert doc["campaign"]["grid"] == "hard" and set(doc) >= {"campaign", "runs", "aggregate", "checks"}
+    by = {(r["controller"], r["safety"]): r for r in doc["runs"]}
+    assert set(by) == {(c, s) for c in ("sdhl", "baseline") for s in ("on", "off")}
+    for (_ctrl, safety), r in by.items():
+        assert {"case", "accel", "range", "controller", "seed", "scenario", "safety", "metrics"} <= set(r)
+        m = r["metrics"]
+        for key in ("collisions", "min_gap", "accel_range", "min_ps", "fft_mean_magnitude", "oscillation_transfer",
+                    "min_ttc", "peak_decel", "safety_interventions", "safety_min_slack", "final_standstill_gap"):
+            assert key in m, key
+        hits = [c for c in m["collisions_detail"] if c["rear"] >= 2]
+        if safety == "on":
+            assert hits == [] and min(m["min_gap"]) >= 2.0 - 1e-6 and min(m["safety_interventions"]) > 0
+            assert max(m["peak_decel"]) > 5.0 and m["commands_out_of_bounds"] == 0
+        else:
+            assert hits and m["safety_interventions"] == [0, 0] and max(m["peak_decel"]) <= 5.0 + 1e-6
+    rows = {(r["controller"], r["safety"]): r for r in summary["hard"]}
+    assert rows[("sdhl", "off")]["collided"] == 1 and rows[("sdhl", "on")]["collided"] == 0
+    report = (out / "report.md").read_text()
+    assert "| hv_stop_v30_a9 | sdhl | on |" in report and "| hv_stop_v30_a9 | baseline | off |" in report
+    assert "With the layer **off**: hv_stop_v30_a9 (baseline); hv_stop_v30_a9 (sdhl)." in report
+    assert "With the layer **on**: none." in report
+
+
+def test_unknown_hard_cell_exits_2(tmp_path: Path, build_dir: Path) -> None:
+    proc = run_cli("--grid", "hard", "--cells", "hard_nope_on", "--out", str(tmp_path / "x"), "--build-dir",
+                   str(build_dir), "--no-progress")
+    assert proc.returncode == 2 and "--cells" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
