@@ -554,3 +554,18 @@ def test_decoded_message_keeps_enum_types() -> None:
     decoded = decode(encode(msg, 4)).message
     assert decoded == msg
     assert isinstance(decoded.mode, Mode) and isinstance(decoded.faults, Fault)  # type: ignore[union-attr]
+
+
+@pytest.mark.parametrize("accel", [-9.0, -8.53, -5.01])
+def test_emergency_commands_and_plans_travel_and_decode_with_cantools_alone(accel: float) -> None:
+    """Issue 13: the safety layer commands (and broadcasts in its plan) down to the emergency capacity -9 m/s^2,
+    below the comfort bound; the AccelDesired and PlanAccel ranges carry it, and cantools decodes it from the DBC."""
+    enc = can_dbc.Encoder()
+    cmd = enc.encode(AccelCommand(1, accel, Mode.SDHL))
+    assert can_dbc.decode(cmd).message.accel == pytest.approx(accel, abs=1e-9)
+    assert DB.decode_message(cmd.arbitration_id, cmd.data)["AccelDesired"] == pytest.approx(accel, abs=1e-9)
+    plan = enc.encode(VehiclePlan(1, (accel, -9.0)))
+    assert can_dbc.decode(plan).message.accels[1] == pytest.approx(-9.0)
+    assert DB.decode_message(plan.arbitration_id, plan.data)["PlanAccel1"] == pytest.approx(-9.0)
+    for msg_type, sig in ((AccelCommand, "AccelDesired"), (VehiclePlan, "PlanAccel0")):
+        assert signal(msg_type, sig).minimum <= -9.0
