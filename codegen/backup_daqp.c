@@ -5,8 +5,9 @@
  * wheel). The step calls it only when its own interior-point method fails, so a defect of one solver is not a
  * fault of the controller; `sdhl profile` calls it on every state as the like-for-like compiled peer.
  *
- * The QP in the variables x = [U (n), t (nh)]:
- *     min 1/2 U'HU + g'U + sum_j c_j t_j   s.t.  t_j - h_{d(j)}.U >= off_j,  t_j >= 0,  AMIN <= U <= AMAX.
+ * The QP in the variables x = [U (n), eta (n_eta = 0 or 1, CVaR), t (nh)]:
+ *     min 1/2 U'HU + g'U + g_eta eta + sum_j c_j t_j
+ *     s.t.  t_j - h_{d(j)}.U + eta >= off_j,  t_j >= 0,  AMIN <= U <= AMAX  (eta free).
  * t enters linearly, so the Hessian is only semidefinite. DAQP's own proximal loop (eps_prox), and a curvature
  * of 1e-6 on t, both returned "optimal" points up to 0.58 m/s^2 from the optimum on 15 of 3000 kink states
  * (casadi 3.7's DAQP; the dual transform scales t's cost by 1/sqrt(curvature)). So t gets the well-conditioned
@@ -26,10 +27,10 @@
 #define PROX_PASSES 8
 #define PROX_TOL 1e-10
 
-int ${prefix}_backup_qp(int n, int nh, int ld, const double *H, const double *g, const double *gap_rows,
-                        const int *h_start, const double *h_off, const double *h_cost, double amin, double amax,
-                        double *U, double *t, int *iters) {
-    const int nv = n + nh, m = nv + nh;
+int ${prefix}_backup_qp(int n, int n_eta, double g_eta, int nh, int ld, const double *H, const double *g,
+                        const double *gap_rows, const int *h_start, const double *h_off, const double *h_cost,
+                        double amin, double amax, double *U, double *t, int *iters) {
+    const int nu = n + n_eta, nv = nu + nh, m = nv + nh;
     int i, j, d, code = 0, pass;
     double *Hf = calloc((size_t)nv * (size_t)nv, sizeof(double));
     double *f = malloc(sizeof(double) * (size_t)nv);
@@ -50,17 +51,24 @@ int ${prefix}_backup_qp(int n, int nh, int ld, const double *H, const double *g,
         bl[i] = amin;
         bu[i] = amax;
     }
+    if (n_eta) { /* eta: free, linear; the same proximal curvature as t */
+        Hf[n * nv + n] = T_REG;
+        f[n] = g_eta;
+        bl[n] = -DAQP_INF;
+        bu[n] = DAQP_INF;
+    }
     for (j = 0; j < nh; ++j) {
-        Hf[(n + j) * nv + n + j] = T_REG;
-        f[n + j] = h_cost[j];
-        bl[n + j] = 0.0;
-        bu[n + j] = DAQP_INF;
+        Hf[(nu + j) * nv + nu + j] = T_REG;
+        f[nu + j] = h_cost[j];
+        bl[nu + j] = 0.0;
+        bu[nu + j] = DAQP_INF;
     }
     /* general rows: t_j - h_d.U >= off_j, where row j is of depth d (rows are grouped by depth) */
     for (d = 1; d <= ld; ++d)
         for (j = h_start[d - 1]; j < h_start[d]; ++j) {
             for (i = 0; i < n; ++i) A[j * nv + i] = -gap_rows[(d - 1) * ld + i];
-            A[j * nv + n + j] = 1.0;
+            if (n_eta) A[j * nv + n] = 1.0;
+            A[j * nv + nu + j] = 1.0;
             bl[nv + j] = h_off[j];
             bu[nv + j] = DAQP_INF;
         }
@@ -90,13 +98,14 @@ int ${prefix}_backup_qp(int n, int nh, int ld, const double *H, const double *g,
         *iters += res.iter;
         if (code <= 0) break;
         for (i = 0; i < nv; ++i) {
-            double prev = pass == 0 ? x[i] : (i < n ? U[i] : t[i - n]), dx = fabs(x[i] - prev);
+            double prev = pass == 0 ? x[i] : (i < nu ? U[i] : t[i - nu]), dx = fabs(x[i] - prev);
             if (dx > change) change = dx;
         }
-        for (i = 0; i < n; ++i) U[i] = x[i];
+        for (i = 0; i < nu; ++i) U[i] = x[i];
+        if (n_eta) f[n] = g_eta - T_REG * U[n];
         for (j = 0; j < nh; ++j) {
-            t[j] = x[n + j];
-            f[n + j] = h_cost[j] - T_REG * t[j];
+            t[j] = x[nu + j];
+            f[nu + j] = h_cost[j] - T_REG * t[j];
         }
         if (pass > 0 && change <= PROX_TOL) break;
     }

@@ -76,6 +76,8 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         Q=_c_list(w.Q),
         e=repr(w.e),
         M=repr(config.hinge_weight),
+        risk_cvar=1 if (w.risk == "cvar" and config.hinge_weight > 0) else 0,
+        cvar_scale=repr(1.0 / (1.0 - w.cvar_alpha)),
         desired_gap=repr(v.desired_gap),
         vehicle_length=repr(v.vehicle_length),
         sqrt2=repr(math.sqrt(2.0)),
@@ -137,9 +139,10 @@ def _backup_header(prefix: str) -> str:
     guard = f"{prefix.upper()}_BACKUP_H"
     return (f"#ifndef {guard}\n#define {guard}\n"
             f"/* DAQP on the condensed QP (see {prefix}_backup.c); returns DAQP's exit flag (> 0: solved) */\n"
-            f"int {prefix}_backup_qp(int n, int nh, int ld, const double *H, const double *g, const double *gap_rows,\n"
-            f"                       const int *h_start, const double *h_off, const double *h_cost, double amin,\n"
-            f"                       double amax, double *U, double *t, int *iters);\n#endif\n")
+            f"int {prefix}_backup_qp(int n, int n_eta, double g_eta, int nh, int ld, const double *H,\n"
+            f"                       const double *g, const double *gap_rows, const int *h_start,\n"
+            f"                       const double *h_off, const double *h_cost, double amin, double amax,\n"
+            f"                       double *U, double *t, int *iters);\n#endif\n")
 
 
 def backup_link_flags() -> tuple[str, ...]:

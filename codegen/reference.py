@@ -157,12 +157,18 @@ class NodeQP:
         for p in t.parent[1:]:
             has_child[p] = True
         J = 0.0
+        cvar = cfg.weights.risk == "cvar"
         for i in range(t.n):
             if i > 0:
                 J += t.prob[i] * X[i] @ Q @ X[i]
-                J += cfg.hinge_weight * t.prob[i] * max(X[i, GAP_ERR_PRED] - cfg.weights.e, 0.0)
+                if not cvar:
+                    J += cfg.hinge_weight * t.prob[i] * max(X[i, GAP_ERR_PRED] - cfg.weights.e, 0.0)
             if has_child[i]:
                 J += t.prob[i] * cfg.weights.R * U[t.depth[i]] ** 2
+        if cvar and cfg.hinge_weight > 0:
+            pi = np.array(t.prob[1:])
+            J += cfg.hinge_weight * pi.sum() * cvar_of(X[1:, GAP_ERR_PRED] - cfg.weights.e, pi / pi.sum(),
+                                                       cfg.weights.cvar_alpha)
         return float(J)
 
     def quadratic(self) -> tuple[np.ndarray, np.ndarray, float]:
@@ -182,6 +188,21 @@ class NodeQP:
             if i in t.parent:
                 H[t.depth[i], t.depth[i]] += 2.0 * t.prob[i] * cfg.weights.R
         return H, g, float(const)
+
+
+def cvar_of(loss: np.ndarray, q: np.ndarray, alpha: float) -> float:
+    """CVaR_alpha of a discrete loss with probabilities q (sum 1): the mean of the worst (1 - alpha) tail, with
+    the atom at the alpha-quantile split; written from the definition (sorting), not from the R-U minimisation."""
+    order = np.argsort(loss)[::-1]
+    tail, acc = 1.0 - alpha, 0.0
+    total = 0.0
+    for i in order:
+        take = min(q[i], tail - acc)
+        if take <= 0.0:
+            break
+        total += take * loss[i]
+        acc += take
+    return float(total / tail)
 
 
 def node_qp(config: SdhlConfig, s: ControllerInput, tree: ReferenceTree | None = None) -> NodeQP:
@@ -217,21 +238,28 @@ def solve_reference(qp: NodeQP, tol: float = 1e-11) -> ReferenceSolution:
     H, g = H[:D, :D], g[:D]
     nodes = list(range(1, t.n)) if cfg.hinge_weight > 0 else []
     m = len(nodes)
-    nv = D + m
+    # CVaR (Rockafellar-Uryasev): one more variable eta after the inputs, cost M P eta, and every node's slack
+    # t_i >= loss_i - eta with weight M pi_i / (1 - alpha)
+    ne = 1 if (cfg.weights.risk == "cvar" and m) else 0
+    nv = D + ne + m
     P = np.zeros((nv, nv))
     P[:D, :D] = H
-    q = np.concatenate([g, [cfg.hinge_weight * t.prob[i] for i in nodes]])
+    scale = 1.0 / (1.0 - cfg.weights.cvar_alpha) if ne else 1.0
+    q = np.concatenate([g, [cfg.hinge_weight * sum(t.prob[i] for i in nodes)] * ne,
+                        [cfg.hinge_weight * t.prob[i] * scale for i in nodes]])
     rows, rhs = [], []
-    # t_i >= G_i[gap] U + f_i[gap] - e   ->  G_i[gap] U - t_i <= e - f_i[gap]
+    # t_i >= G_i[gap] U + f_i[gap] - e (- eta)  ->  G_i[gap] U (- eta) - t_i <= e - f_i[gap]
     for j, i in enumerate(nodes):
         r = np.zeros(nv)
         r[:D] = qp.G[i][GAP_ERR_PRED, :D]
-        r[D + j] = -1.0
+        if ne:
+            r[D] = -1.0
+        r[D + ne + j] = -1.0
         rows.append(r)
         rhs.append(cfg.weights.e - qp.free[i][GAP_ERR_PRED])
     for j in range(m):  # -t <= 0
         r = np.zeros(nv)
-        r[D + j] = -1.0
+        r[D + ne + j] = -1.0
         rows.append(r)
         rhs.append(0.0)
     for k in range(D):  # a_min <= U_k <= a_max

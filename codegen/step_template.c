@@ -39,6 +39,12 @@
 #define M_INT $branches         /* children per branching: intervals (paper) or Gauss-Hermite points */
 #define MODEL $model_id           /* leader model: 0 paper OVM (eq. 11), 1 FVDM, 2 FVDM with persistence (OU) */
 #define BRANCHING $branching_id   /* 0 the paper's intervals (eq. 13-14), 1 Gauss-Hermite points */
+/* Risk term: 0 the paper's hinge M sum pi max(x3 - e, 0); 1 Rockafellar-Uryasev CVaR_alpha of the gap shortfall
+ * x3 - e over the tree's nodes, M P (eta + 1/(1-alpha) sum_i q_i max(x3_i - e - eta, 0)) with q = pi / P, P the
+ * summed probability of the non-root nodes: one auxiliary eta (stored after the inputs, U[n_u]) and the same
+ * slack rows with eta in them -- still a QP, with the same per-depth structure. */
+#define RISK_CVAR $risk_cvar
+#define NV (N_H + RISK_CVAR)     /* QP variables before the slacks: the inputs, and eta */
 #define NCAND (1 + M_INT * NMAX)
 #define BASELINE $baseline      /* 1: single deterministic branch, no hinge (HL-CACC) */
 
@@ -58,6 +64,7 @@ static const double GH_W[M_INT] = {$gh_w};
 static const double QW[NX] = {$Q};
 static const double E_HINGE = $e;
 static const double M_HINGE = $M;
+static const double CVAR_SCALE = $cvar_scale; /* 1 / (1 - alpha) */
 static const double DESIRED_GAP = $desired_gap;
 static const double VEHICLE_LENGTH = $vehicle_length;
 static const double SQRT2 = $sqrt2;
@@ -116,8 +123,8 @@ typedef struct {
     /* per-depth aggregates: P[d-1] = sum pi at depth d, PNL[d] = non-leaf mass at depth d, F[d-1] = sum pi f */
     double P[N_H], PNL[N_H], F[N_H * NX], const_quad, const_hinge;
     /* condensed QP */
-    double H[N_H * N_H], g[N_H];
-    int nh, n_u;
+    double H[N_H * N_H], g[N_H], g_eta; /* g_eta = M P, the linear cost of eta (CVaR) */
+    int nh, n_u, n_v; /* n_v = n_u inputs + RISK_CVAR */
     /* hinge rows, merged where they coincide (same depth and offset) and grouped by depth: the rows of depth d
      * are [h_start[d-1], h_start[d]) */
     int h_start[N_H + 1];
@@ -125,13 +132,13 @@ typedef struct {
     int row_of_parent[NMAX], row_depth[NMAX], last_row_at[N_H + 1], bucket[N_H + 1];
     double row_off[NMAX], row_cost[NMAX];
     /* IPM iterates: U, t, slacks and multipliers of (hinge rows | t >= 0 | U >= lb | U <= ub) */
-    double U[N_H], t[NMAX], U_best[N_H], kkt, kkt_best;
+    double U[NV], t[NMAX], U_best[NV], kkt, kkt_best;
     int ipm_iter_cap; /* 0: IPM_MAX_ITER; set by ${prefix}_set_ipm_iter_cap (tests force the backup with it) */
     double s[NCON_MAX], lam[NCON_MAX], ds[NCON_MAX], dlam[NCON_MAX], rp[NCON_MAX], rc[NCON_MAX];
     /* per iteration: 1/s of every constraint; per hinge row 1/(d1 + d2) and d1/(d1 + d2), d = lam/s */
     double inv_s[NCON_MAX], inv_d12[NMAX], frac1[NMAX];
-    double dU[N_H], dt_[NMAX], rdU[N_H], rdt[NMAX], rd_scale;
-    double K[N_H * N_H], K_inv_diag[N_H], rhs[N_H], zd[N_H];
+    double dU[NV], dt_[NMAX], rdU[NV], rdt[NMAX], rd_scale;
+    double K[NV * NV], K_inv_diag[NV], rhs[NV], zd[N_H];
     int h_len[N_H];
     double ds_aff[NCON_MAX], dlam_aff[NCON_MAX];
     const double *cond_arg[3];
@@ -418,6 +425,7 @@ static void aggregate(ws_t *w) {
     memset(w->F, 0, sizeof w->F);
     w->const_quad = 0.0;
     w->const_hinge = 0.0;
+    w->g_eta = 0.0;
     for (d = 0; d <= N_H; ++d) w->last_row_at[d] = -1;
     for (i = 0; i < w->n_nodes; ++i) {
         double pi = w->prob[i];
@@ -432,8 +440,10 @@ static void aggregate(ws_t *w) {
         }
         if (M_HINGE > 0.0) {
             double off = w->free_resp[i][2] - E_HINGE;
-            double cost = M_HINGE * pi;
-            if (!GAP_ROW_NONZERO[d - 1]) {
+            double cost = RISK_CVAR ? M_HINGE * pi * CVAR_SCALE : M_HINGE * pi;
+            if (RISK_CVAR) w->g_eta += M_HINGE * pi;
+            /* a row whose gap error no input reaches is a constant for the hinge; for CVaR it still has eta */
+            if (!RISK_CVAR && !GAP_ROW_NONZERO[d - 1]) {
                 if (off > 0.0) w->const_hinge += cost * off; /* does not depend on U */
             } else if (cost > 0.0) {
                 int par = w->parent[i], r = w->row_of_parent[par];
@@ -498,28 +508,30 @@ static double gap_dot(const ws_t *w, int d, const double *u) {
     return acc;
 }
 
-/* zd[d-1] = h_d . u for every depth: the hinge rows of one depth share h_d, so each product is computed once */
+/* zd[d-1] = h_d . u (- eta for CVaR) for every depth: the hinge rows of one depth share h_d, so each product is
+ * computed once */
 static void depth_dots(const ws_t *w, const double *u, double *zd) {
     int d;
-    for (d = 1; d <= N_H; ++d) zd[d - 1] = gap_dot(w, d, u);
+    const double eta = RISK_CVAR ? u[w->n_u] : 0.0;
+    for (d = 1; d <= N_H; ++d) zd[d - 1] = gap_dot(w, d, u) - eta;
 }
 
-/* In-place Cholesky of the n x n (row-major, stride N_H) matrix, and the reciprocals of its diagonal (the
+/* In-place Cholesky of the n x n (row-major, stride NV) matrix, and the reciprocals of its diagonal (the
  * solves then multiply: they run two or three times per iteration); 0 on success. */
 static int cholesky(double *K, double *inv_diag, int n) {
     int i, j, k;
     for (j = 0; j < n; ++j) {
-        double dsum = K[j * N_H + j], inv;
-        for (k = 0; k < j; ++k) dsum -= K[j * N_H + k] * K[j * N_H + k];
+        double dsum = K[j * NV + j], inv;
+        for (k = 0; k < j; ++k) dsum -= K[j * NV + k] * K[j * NV + k];
         if (!(dsum > 0.0)) return 1;
         dsum = sqrt(dsum);
-        K[j * N_H + j] = dsum;
+        K[j * NV + j] = dsum;
         inv = 1.0 / dsum;
         inv_diag[j] = inv;
         for (i = j + 1; i < n; ++i) {
-            double acc = K[i * N_H + j];
-            for (k = 0; k < j; ++k) acc -= K[i * N_H + k] * K[j * N_H + k];
-            K[i * N_H + j] = acc * inv;
+            double acc = K[i * NV + j];
+            for (k = 0; k < j; ++k) acc -= K[i * NV + k] * K[j * NV + k];
+            K[i * NV + j] = acc * inv;
         }
     }
     return 0;
@@ -529,12 +541,12 @@ static void chol_solve(const double *L, const double *inv_diag, int n, double *b
     int i, k;
     for (i = 0; i < n; ++i) {
         double acc = b[i];
-        for (k = 0; k < i; ++k) acc -= L[i * N_H + k] * b[k];
+        for (k = 0; k < i; ++k) acc -= L[i * NV + k] * b[k];
         b[i] = acc * inv_diag[i];
     }
     for (i = n - 1; i >= 0; --i) {
         double acc = b[i];
-        for (k = i + 1; k < n; ++k) acc -= L[k * N_H + i] * b[k];
+        for (k = i + 1; k < n; ++k) acc -= L[k * NV + i] * b[k];
         b[i] = acc * inv_diag[i];
     }
 }
@@ -554,6 +566,10 @@ static void residuals(ws_t *w) {
         w->rd_scale = maxd(w->rd_scale, maxd(w->lam[ob + r], w->lam[ou + r]));
         w->rdU[r] = w->g[r] + acc - w->lam[ob + r] + w->lam[ou + r];
     }
+    if (RISK_CVAR) {
+        w->rdU[n] = w->g_eta; /* eta: its linear cost, minus the multipliers of every row (coefficient -1) */
+        w->rd_scale = maxd(w->rd_scale, w->g_eta);
+    }
     depth_dots(w, w->U, w->zd);
     for (d = 1; d <= N_H; ++d) {
         const int j1 = w->h_start[d];
@@ -565,11 +581,13 @@ static void residuals(ws_t *w) {
             w->rp[j] = w->t[j] - z - w->h_off[j] - w->s[j];
             w->rp[nh + j] = w->t[j] - w->s[nh + j];
         }
-        if (j1 > w->h_start[d - 1])
+        if (j1 > w->h_start[d - 1]) {
             for (k = 0; k < w->h_len[d - 1]; ++k) {
                 w->rdU[k] += lsum * GAP_ROW[d - 1][k];
                 w->rd_scale = maxd(w->rd_scale, fabs(lsum * GAP_ROW[d - 1][k]));
             }
+            if (RISK_CVAR) w->rdU[n] -= lsum;
+        }
     }
     for (k = 0; k < n; ++k) {
         w->rp[ob + k] = w->U[k] - AMIN - w->s[ob + k];
@@ -584,8 +602,13 @@ static int factor(ws_t *w) {
     const int ob = 2 * nh, ou = 2 * nh + n, mc = 2 * nh + 2 * n;
     for (j = 0; j < mc; ++j) w->inv_s[j] = 1.0 / w->s[j];
     for (r = 0; r < n; ++r)
-        for (c = 0; c < n; ++c) w->K[r * N_H + c] = w->H[r * N_H + c];
-    for (r = 0; r < n; ++r) w->K[r * N_H + r] += w->lam[ob + r] * w->inv_s[ob + r] + w->lam[ou + r] * w->inv_s[ou + r];
+        for (c = 0; c < n; ++c) w->K[r * NV + c] = w->H[r * N_H + c];
+    for (r = 0; r < n; ++r) w->K[r * NV + r] += w->lam[ob + r] * w->inv_s[ob + r] + w->lam[ou + r] * w->inv_s[ou + r];
+    if (RISK_CVAR)
+        for (r = 0; r <= n; ++r) { /* eta: no curvature of its own */
+            w->K[r * NV + n] = 0.0;
+            w->K[n * NV + r] = 0.0;
+        }
     for (d = 1; d <= N_H; ++d) {
         const int j1 = w->h_start[d];
         double wd = 0.0;
@@ -600,10 +623,15 @@ static int factor(ws_t *w) {
         }
         for (r = 0; r < w->h_len[d - 1]; ++r) {
             double whr = wd * GAP_ROW[d - 1][r];
-            for (c = 0; c < w->h_len[d - 1]; ++c) w->K[r * N_H + c] += whr * GAP_ROW[d - 1][c];
+            for (c = 0; c < w->h_len[d - 1]; ++c) w->K[r * NV + c] += whr * GAP_ROW[d - 1][c];
+            if (RISK_CVAR) { /* the row's augmented vector is [h_d, -1] */
+                w->K[r * NV + n] -= whr;
+                w->K[n * NV + r] -= whr;
+            }
         }
+        if (RISK_CVAR) w->K[n * NV + n] += wd;
     }
-    return cholesky(w->K, w->K_inv_diag, n);
+    return cholesky(w->K, w->K_inv_diag, w->n_v);
 }
 
 /* Solve the Newton system for complementarity residual rc (rp, rd from residuals()); fills dU, dt_, ds, dlam. */
@@ -616,6 +644,7 @@ static void newton(ws_t *w, const double *rc, double *ds, double *dlam) {
         double rho_u = (rc[ou + k] + lam[ou + k] * rp[ou + k]) * inv_s[ou + k];
         w->rhs[k] = -w->rdU[k] - rho_l + rho_u;
     }
+    if (RISK_CVAR) w->rhs[n] = -w->rdU[n];
     for (d = 1; d <= N_H; ++d) {
         const int j1 = w->h_start[d];
         double acc = 0.0;
@@ -629,9 +658,10 @@ static void newton(ws_t *w, const double *rc, double *ds, double *dlam) {
             w->dt_[j] = rhs_t; /* stash; completed after dU is known */
         }
         for (k = 0; k < w->h_len[d - 1]; ++k) w->rhs[k] += acc * GAP_ROW[d - 1][k];
+        if (RISK_CVAR) w->rhs[n] -= acc;
     }
-    memcpy(w->dU, w->rhs, sizeof(double) * (size_t)n);
-    chol_solve(w->K, w->K_inv_diag, n, w->dU);
+    memcpy(w->dU, w->rhs, sizeof(double) * (size_t)w->n_v);
+    chol_solve(w->K, w->K_inv_diag, w->n_v, w->dU);
     depth_dots(w, w->dU, w->zd);
     for (d = 1; d <= N_H; ++d) {
         const int j1 = w->h_start[d];
@@ -686,9 +716,13 @@ static double norm_inf(const double *v, int m) {
 static int solve_qp(ws_t *w, int *iters) {
     int n = w->n_u, nh = w->nh, j, k, it, d;
     const int ob = 2 * nh, ou = 2 * nh + n, mc = 2 * nh + 2 * n;
-    double gscale = 1.0 + norm_inf(w->g, n);
-    /* start: U at the clamped unconstrained minimiser, pulled 10 % inside the box */
-    for (k = 0; k < n; ++k) for (j = 0; j < n; ++j) w->K[k * N_H + j] = w->H[k * N_H + j];
+    double gscale = 1.0 + maxd(norm_inf(w->g, n), w->g_eta);
+    /* the share of a row's weight its first multiplier starts with: for CVaR (1 - alpha), so that the rows'
+     * multipliers sum to eta's cost and the start is dual feasible in eta */
+    const double lam_share = RISK_CVAR ? 1.0 / CVAR_SCALE : 0.5;
+    /* start: U at the clamped unconstrained minimiser, pulled 10 % inside the box; eta (CVaR) at 0 */
+    for (k = 0; k < n; ++k) for (j = 0; j < n; ++j) w->K[k * NV + j] = w->H[k * N_H + j];
+    if (RISK_CVAR) w->U[n] = 0.0;
     if (cholesky(w->K, w->K_inv_diag, n)) return ST_NUMERICAL;
     for (k = 0; k < n; ++k) w->U[k] = -w->g[k];
     chol_solve(w->K, w->K_inv_diag, n, w->U);
@@ -707,8 +741,8 @@ static int solve_qp(ws_t *w, int *iters) {
             w->t[j] = (z > 0.0 ? z : 0.0) + 0.1; /* 0.1 m above the kink: 0.25-0.4 fewer iterations than 1 m */
             w->s[j] = w->t[j] - z;
             w->s[nh + j] = w->t[j];
-            w->lam[j] = 0.5 * w->h_cost[j];
-            w->lam[nh + j] = 0.5 * w->h_cost[j];
+            w->lam[j] = lam_share * w->h_cost[j];
+            w->lam[nh + j] = w->h_cost[j] - w->lam[j];
         }
     }
     double mu_prev = INFINITY;
@@ -721,7 +755,7 @@ static int solve_qp(ws_t *w, int *iters) {
         for (j = 0; j < mc; ++j) mu += w->s[j] * w->lam[j];
         mu /= mc;
         {
-            double rd = norm_inf(w->rdU, n), rdt = norm_inf(w->rdt, nh), rpn = norm_inf(w->rp, mc);
+            double rd = norm_inf(w->rdU, w->n_v), rdt = norm_inf(w->rdt, nh), rpn = norm_inf(w->rp, mc);
             double kkt;
             IPM_TRACE("it %2d mu %.3e rd %.3e/%.3e rdt %.3e rp %.3e U0 %.9f\n", it, mu, rd, w->rd_scale, rdt, rpn,
                       w->U[0]);
@@ -732,7 +766,7 @@ static int solve_qp(ws_t *w, int *iters) {
             kkt = maxd(maxd(rd / w->rd_scale, rdt / (1.0 + M_HINGE)), maxd(rpn / PRIMAL_SCALE, mu / (KKT_MU_RATIO * gscale)));
             if (kkt < w->kkt_best) {
                 w->kkt_best = kkt;
-                memcpy(w->U_best, w->U, sizeof(double) * (size_t)n);
+                memcpy(w->U_best, w->U, sizeof(double) * (size_t)w->n_v);
             }
             if (kkt <= KKT_TOL) {
                 *iters = it;
@@ -777,7 +811,7 @@ static int solve_qp(ws_t *w, int *iters) {
             }
         }
         IPM_TRACE("      a_aff %.3e sigma %.3e a %.3e stalled %d\n", a_aff, sigma, a, stalled);
-        for (k = 0; k < n; ++k) w->U[k] += a * w->dU[k];
+        for (k = 0; k < w->n_v; ++k) w->U[k] += a * w->dU[k];
         for (j = 0; j < nh; ++j) w->t[j] += a * w->dt_[j];
         for (j = 0; j < mc; ++j) {
             w->s[j] += a * w->ds[j];
@@ -790,7 +824,7 @@ static int solve_qp(ws_t *w, int *iters) {
     *iters = it;
     w->kkt = w->kkt_best;
     if (w->kkt_best <= KKT_ACCEPT) {
-        memcpy(w->U, w->U_best, sizeof(double) * (size_t)n);
+        memcpy(w->U, w->U_best, sizeof(double) * (size_t)w->n_v);
         return ST_OK;
     }
     return it >= max_iter ? ST_MAX_ITER : ST_NUMERICAL;
@@ -805,6 +839,7 @@ static double objective(ws_t *w) {
         for (c = 0; c < n; ++c) acc += w->H[r * N_H + c] * w->U[c];
         J += 0.5 * w->U[r] * acc + w->g[r] * w->U[r];
     }
+    if (RISK_CVAR) J += w->g_eta * w->U[n]; /* with eta at its optimum this is M P CVaR_alpha */
     depth_dots(w, w->U, w->zd);
     for (d = 1; d <= N_H; ++d)
         for (j = w->h_start[d - 1]; j < w->h_start[d]; ++j) {
@@ -817,8 +852,8 @@ static double objective(ws_t *w) {
 #ifndef SDHL_NO_BACKUP
 /* The condensed QP of the workspace solved by the backup (DAQP) into w->U; DAQP's exit flag (> 0: solved). */
 static int backup_solve(ws_t *w, int *iters) {
-    return ${prefix}_backup_qp(w->n_u, w->nh, N_H, w->H, w->g, &GAP_ROW[0][0], w->h_start, w->h_off, w->h_cost,
-                               AMIN, AMAX, w->U, w->t, iters);
+    return ${prefix}_backup_qp(w->n_u, RISK_CVAR, w->g_eta, w->nh, N_H, w->H, w->g, &GAP_ROW[0][0], w->h_start,
+                               w->h_off, w->h_cost, AMIN, AMAX, w->U, w->t, iters);
 }
 
 /* The last step's condensed QP solved again by the backup alone (the like-for-like peer of `sdhl profile`):
@@ -859,6 +894,8 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     aggregate(w);
     condense(w);
     w->n_u = w->depth_max; /* inputs at depths no node reaches are dropped: H is positive definite on the rest */
+    w->n_v = w->n_u > 0 ? w->n_u + RISK_CVAR : 0;
+    if (RISK_CVAR) w->U[w->n_u] = 0.0;
     gap_row_lengths(w, w->n_u);
     t2 = now_us();
     w->kkt = 0.0;

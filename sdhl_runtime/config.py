@@ -119,6 +119,9 @@ class DriverModel:
         return self.intervals if self.branching == "paper" else self.branches
 
 
+RISKS = ("hinge", "cvar")
+
+
 @dataclass(frozen=True)
 class Weights:
     """Cost weights of eq. 16."""
@@ -127,6 +130,10 @@ class Weights:
     R: float = 2.0
     e: float = 2.0  # m, hinge threshold on the predecessor gap error x(3)
     M: float = 1000.0  # hinge (CVaR-style) weight
+    # the risk term: "hinge" (the paper's eq. 16) or "cvar", the Rockafellar-Uryasev CVaR at level cvar_alpha of
+    # the gap shortfall x(3) - e over the tree's nodes, weighted M times their summed probability
+    risk: str = "hinge"
+    cvar_alpha: float = 0.9
 
     def __post_init__(self) -> None:
         if len(self.Q) != 5:
@@ -138,6 +145,11 @@ class Weights:
         finite_number("weights.e", self.e)
         if finite_number("weights.M", self.M) < 0:
             raise ConfigError("weights.M", f"must be >= 0, got {self.M}")
+        if self.risk not in RISKS:
+            raise ConfigError("weights.risk", f"must be one of {', '.join(RISKS)}, got {self.risk!r}")
+        # at alpha = 0 CVaR is the mean, linear in eta below the smallest loss: eta would have no optimum
+        if not 0.0 < finite_number("weights.cvar_alpha", self.cvar_alpha) < 1.0:
+            raise ConfigError("weights.cvar_alpha", f"must be in (0, 1), got {self.cvar_alpha}")
 
 
 @dataclass(frozen=True)
@@ -237,6 +249,8 @@ class SdhlConfig:
             "R": w.R,
             "e": w.e,
             "M": self.hinge_weight,
+            "risk": w.risk,
+            "cvar_alpha": w.cvar_alpha,
             "a_min": v.a_min,
             "a_max": v.a_max,
             "desired_gap": v.desired_gap,
@@ -299,4 +313,9 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
         raise ConfigError("--driver-params", f"cannot read {path}: {exc}") from None
     if not isinstance(data, dict) or "driver" not in data:
         raise ConfigError("--driver-params", f"{path} must hold a JSON object with a 'driver' object")
-    return dataclasses.replace(config, driver=driver_from_mapping(data["driver"], config.driver))
+    config = dataclasses.replace(config, driver=driver_from_mapping(data["driver"], config.driver))
+    # the risk term of the cost, when the file sets it (a missing key keeps the configuration's)
+    risk = {k: data[k] for k in ("risk", "cvar_alpha") if k in data}
+    if risk:
+        config = dataclasses.replace(config, weights=dataclasses.replace(config.weights, **risk))
+    return config

@@ -133,3 +133,30 @@ def test_bad_driver_params_exit_2(tmp_path):
     params.write_text(json.dumps({"driver": {"v0": -1.0}}))
     out = sdhl("generate", "--out", str(tmp_path), "--driver-params", str(params))
     assert out.returncode == 2 and "driver.v0" in out.stderr
+
+
+def test_params_file_sets_model_branching_and_cvar_risk(tmp_path):
+    """Model kind, branching and the risk term come from the params JSON; they are in the spec hash and in
+    sdhl solve's params."""
+    params = tmp_path / "p.json"
+    params.write_text(json.dumps({"driver": {"model": "ou_fvdm", "lam": 0.3, "tau_r": 1.2, "sigma0": 1.5,
+                                             "branching": "gauss_hermite", "branches": 3},
+                                  "risk": "cvar", "cvar_alpha": 0.8}))
+    state = tmp_path / "s.json"
+    state.write_text(json.dumps(STATE))
+    out = sdhl("solve", "--state", str(state), "--nodes", "12", "--build-dir", str(tmp_path / "b"),
+               "--driver-params", str(params), "--json")
+    assert out.returncode == 2 and "sdhl generate" in out.stderr  # not built yet: refused, says how
+    assert sdhl("generate", "--nodes", "12", "--controller", "sdhl", "--out", str(tmp_path / "b"),
+                "--driver-params", str(params)).returncode == 0
+    out = sdhl("solve", "--state", str(state), "--nodes", "12", "--build-dir", str(tmp_path / "b"),
+               "--driver-params", str(params), "--json")
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    assert got["params"]["risk"] == "cvar" and got["params"]["cvar_alpha"] == 0.8
+    assert got["params"]["driver"]["model"] == "ou_fvdm" and got["params"]["driver"]["branching"] == "gauss_hermite"
+    assert got["status"] == "ok"
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"driver": {"model": "idm"}}))
+    out = sdhl("solve", "--state", str(state), "--driver-params", str(bad), "--json")
+    assert out.returncode == 2 and "driver.model" in out.stderr and len(out.stderr.strip().splitlines()) == 1

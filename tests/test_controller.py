@@ -425,3 +425,44 @@ def test_gauss_hermite_branches_carry_the_predictive_moments():
         assert sum(pi * (ai - mean) ** 2 for pi, ai in zip(p, a)) == pytest.approx(0.49, rel=1e-12)
     p, a = quadrature_branches(0.4, 0.0, -5.0, 3.0, 3)  # standstill: one branch
     assert p == [0.0, 1.0, 0.0] and a[1] == 0.4
+
+
+@pytest.mark.parametrize("alpha,nodes", [(0.9, 50), (0.5, 200), (0.99, 50)])
+def test_cvar_risk_matches_the_reference_and_the_backup(alpha, nodes):
+    """risk: cvar -- the compiled step (one eta, merged slack rows) against the reference written node by node
+    (Clarabel on the R-U form; the objective from a sorting CVaR), and the DAQP backup on the same QP."""
+    config = dataclasses.replace(SDHL.with_nodes(nodes), weights=dataclasses.replace(SDHL.weights, risk="cvar",
+                                                                                      cvar_alpha=alpha))
+    ctrl, capped = controller(config), controller(config)
+    capped.set_ipm_iter_cap(2)
+    for s in [KINK_STATE, *STATES[:50], *_kink_sweep(40, seed=round(alpha * 100))]:
+        r = ctrl.step(s)
+        assert r.ok and r.solver == "ipm" and r.kkt_residual <= 1e-8, (r.status, s)
+        ref = solve_reference(node_qp(config, s))
+        assert abs(r.u0 - ref.U[0]) <= 1e-6, (s, r.u0, ref.U[0])
+        assert r.objective == pytest.approx(ref.objective, rel=1e-8)
+        b = capped.step(s)
+        assert b.ok and b.solver == "daqp" and abs(b.u0 - r.u0) <= 1e-6
+
+
+def test_cvar_of_is_the_tail_mean():
+    from codegen.reference import cvar_of
+
+    loss, q = np.array([0.0, 1.0, 2.0, 10.0]), np.array([0.4, 0.3, 0.2, 0.1])
+    assert cvar_of(loss, q, 0.9) == pytest.approx(10.0)
+    assert cvar_of(loss, q, 0.8) == pytest.approx((0.1 * 10 + 0.1 * 2) / 0.2)
+    # the Rockafellar-Uryasev minimum over eta gives the same number
+    etas = np.linspace(-1, 11, 12001)
+    ru = min(e + np.sum(q * np.maximum(loss - e, 0.0)) / 0.2 for e in etas)
+    assert ru == pytest.approx(cvar_of(loss, q, 0.8), abs=1e-3)
+
+
+def test_cvar_alpha_out_of_range_is_refused():
+    from sdhl_runtime.config import Weights
+    from sdhl_runtime.errors import ConfigError
+
+    for bad in (0.0, 1.0, -0.1, float("nan")):
+        with pytest.raises(ConfigError, match="cvar_alpha"):
+            Weights(risk="cvar", cvar_alpha=bad)
+    with pytest.raises(ConfigError, match="weights.risk"):
+        Weights(risk="var")
