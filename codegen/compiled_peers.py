@@ -174,6 +174,10 @@ def run_compiled_peers(ctrl: Controller, states: Sequence[ControllerInput], name
                        repeat: int = 3, progress: Callable[[], None] | None = None) -> CompiledPeerRun:
     """Our QP phase and every peer in ``names`` on the QP of each state's step, ``repeat`` times each."""
     run = CompiledPeerRun(ctrl.n_max)
+    if ctrl.config.weights.risk != "hinge":
+        # the exported QP is the hinge's; the CVaR form has eta in every row (the backup solves it, in the step)
+        run.unavailable = {name: f"risk {ctrl.config.weights.risk}: only the hinge QP is exported" for name in names}
+        return run
     solvers: dict[str, Callable[[CondensedQP], tuple[str, np.ndarray, float, int]]] = {}
     for name in names:
         if name == "daqp":

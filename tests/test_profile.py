@@ -92,7 +92,7 @@ def test_compiled_peers_solve_our_qp_and_agree(profile_run):
     report, _ = profile_run
     compiled = report["compiled_peers"]
     assert compiled["names"] == ["daqp", "piqp", "proxsuite"] and compiled["states"] == 40
-    assert [e["nodes"] for e in compiled["results"]] == list(SIZES)
+    assert [e["nodes"] for e in compiled["results"]] == [8]  # the --peer-nodes sizes
     for e in compiled["results"]:
         assert e["ours"]["failures"] == 0 and e["ours"]["ratio_to_ours"] == 1.0
         for name in ("ours", *compiled["names"]):

@@ -146,7 +146,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--peers", type=_peer_list, default=PEER_NAMES,
                    help="peer solvers on the same states: none, all, or a list of casadi,cvxpy,osqp (default all)")
     p.add_argument("--peer-nodes", type=_node_list, default=None,
-                   help="tree sizes at which the peers run, a subset of --nodes (default: 50 and 100 where "
+                   help="tree sizes at which the peers (Python-level and compiled) run, a subset of --nodes "
+                        "(default: 50 and 100 where "
                         "profiled, else the smallest size)")
     p.add_argument("--peer-states", type=_int_at_least(1), default=20,
                    help="states of the stream the peers solve, spread over it (default 20)")
@@ -531,6 +532,7 @@ def run(args: argparse.Namespace) -> int:
                                               f"{','.join(map(str, configs))}")
     else:
         peer_nodes = [n for n in DEFAULT_PEER_NODES if n in configs] or [min(configs)]
+    compiled_nodes = list(peer_nodes)  # the compiled peers run at the same sizes, even with --peers none
     if not args.peers:
         peer_nodes = []
 
@@ -568,9 +570,10 @@ def run(args: argparse.Namespace) -> int:
         sample = list(stream.subset(args.compiled_states))
         compiled["states"] = len(sample)
         compiled["repeat"] = args.peer_repeat
-        with tqdm(total=len(configs) * len(sample), desc="compiled peers", unit="state", file=sys.stderr,
+        compiled["nodes"] = compiled_nodes
+        with tqdm(total=len(compiled_nodes) * len(sample), desc="compiled peers", unit="state", file=sys.stderr,
                   disable=None, leave=False) as bar:
-            for n in configs:
+            for n in compiled_nodes:
                 run_c = run_compiled_peers(controllers[n], sample, args.compiled_peers, repeat=args.peer_repeat,
                                            progress=lambda: bar.update(1))
                 compiled["results"].append(run_c.summary())
