@@ -487,6 +487,8 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
     human = cell.case == "human"
     sil_kwargs: dict[str, Any] = {"safety": settings.safety,
                                   "world_hook": _recorded_leader_hook(cell, settings.settle) if human else None}
+    if human:  # the world places the followers from the leader: start it at the first recorded gap
+        sil_kwargs["leader_gap"] = cell.human.gap[0]
     if hasattr(cell, "sil_extras"):  # hil_sim.hard: the scenario's layer, leader, faults, cut-in car, plant lag
         sil_kwargs.update(cell.sil_extras(spec.seed, settings.settle, duration, settings.config))
     options = SilOptions(profile=profile, n_followers=settings.n_followers, controller=spec.controller,

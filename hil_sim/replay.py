@@ -67,6 +67,14 @@ class HumanWindow:
     def duration(self) -> float:
         return (len(self.v_front) - 1) * self.dt
 
+    def truncated(self, seconds: float) -> HumanWindow:
+        """The first ``seconds`` of the window (itself when it is not longer)."""
+        n = round(seconds / self.dt) + 1
+        if n >= len(self.v_front):
+            return self
+        return HumanWindow(self.pair, self.start, self.dt, self.source, self.v_front[:n], self.v_lead[:n],
+                           self.a_lead[:n], self.gap[:n])
+
     def settle_steps(self, settle: float) -> int:
         return round(settle / self.dt)
 

@@ -128,8 +128,13 @@ def _cells(args: argparse.Namespace) -> list[Any]:
         from hil_sim.calib_data import parse_pair_ids
         from hil_sim.replay import load_human_windows
 
+        from hil_sim.profiles import DEFAULT_SETTLE
+
         ids = None if args.pairs is None else parse_pair_ids(args.pairs)
-        return ev.human_cells(load_human_windows(_human_files(args.data), ids, args.window))
+        windows = load_human_windows(_human_files(args.data), ids, args.window)
+        if args.duration is not None:  # the cell's window is what is replayed
+            windows = [w.truncated(args.duration - DEFAULT_SETTLE) for w in windows]
+        return ev.human_cells(windows)
     if args.grid == "hard":
         from hil_sim.hard import hard_cells
 

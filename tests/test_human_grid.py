@@ -1,0 +1,315 @@
+"""``sdhl evaluate --grid human``: the platoon leader replays a recorded human follower exactly, the recorded leader
+is the background HV; a tiny grid through the CLI with the JSON contract; malformed CSVs are one-line exit-2
+errors; a stop-and-go record down to standstill runs without contact; the 1 s-ahead prediction scores against an
+independent computation on hand-built trees.
+
+Tests that need the recorded pairs read them from ``../shared/data`` and skip with the reason when it is absent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from hil_sim import evaluate as ev
+from hil_sim.metrics import PREDICTION_SD_FLOOR, gaussian_scores, tree_prediction
+from hil_sim.replay import human_windows, load_human_windows
+from sdhl_runtime.config import SdhlConfig
+
+from _solvers import ROOT, ensure
+
+SDHL = str(Path(sys.executable).with_name("sdhl"))
+DATA = ROOT.parent / "shared" / "data"
+NGSIM = DATA / "ngsim_i80_precise_pairs.csv"
+ASTAZERO = DATA / "openacc_astazero_human_pairs.csv"
+SETTLE = 10.0
+
+
+def need(*paths: Path) -> None:
+    missing = [p for p in paths if not p.exists()]
+    if missing:
+        pytest.skip(f"recorded pairs not available: {missing[0]} is missing (../shared/data beside the checkout)")
+
+
+@pytest.fixture(scope="module")
+def build_dir() -> Path:
+    ensure(SdhlConfig(controller="baseline"))
+    return ensure(SdhlConfig())
+
+
+def settings(build_dir: Path, n_followers: int = 2, duration: float | None = None) -> ev.Settings:
+    config = SdhlConfig()
+    return ev.Settings(config=config, build_dir=str(build_dir.resolve()), duration=duration,
+                       n_followers=n_followers, solver_digests=ev.solver_digests(config, build_dir))
+
+
+def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([SDHL, "evaluate", *args], capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+
+
+def _one_line_exit_2(proc: subprocess.CompletedProcess, *fields: str) -> None:
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    for f in fields:
+        assert f in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+
+
+# -- the leader replays the record exactly ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("pair, start", [(95, 0.0), (2, 600.0)])
+def test_the_leader_replays_the_recorded_follower_exactly(build_dir: Path, pair: int, start: float) -> None:
+    """Speed, broadcast acceleration, radar gap and range rate of the leader equal the record sample by sample
+    (AstaZero pair 2 is the one whose gap drifted negative when the leader integrated its GNSS speed)."""
+    from hil_sim.world import BACKGROUND, LEADER
+
+    need(NGSIM, ASTAZERO)
+    windows = [w.truncated(40.0) for w in load_human_windows([NGSIM, ASTAZERO], [pair]) if w.start == start]
+    assert len(windows) == 1
+    cell = ev.human_cells(windows)[0]
+    rec = ev.execute_run(ev.RunSpec(cell, "baseline", 0, detail=True), settings(build_dir))
+    series = rec["series"]  # the run's own time series (4 decimals)
+    v, a, gap = (np.array(series[k], dtype=float) for k in ("v", "a", "gap"))
+    w = cell.human
+    hold = round(SETTLE / w.dt)
+    n = v.shape[0] - hold
+    assert n == len(w.v_lead)
+    tol = 5.1e-5  # the stored series' rounding
+    np.testing.assert_allclose(v[hold:, LEADER], w.v_lead, atol=tol, rtol=0)
+    np.testing.assert_allclose(a[hold:, LEADER], w.a_lead, atol=tol, rtol=0)
+    np.testing.assert_allclose(gap[hold:, LEADER], w.gap, atol=tol, rtol=0)
+    np.testing.assert_allclose(v[hold:, BACKGROUND], w.v_front, atol=tol, rtol=0)
+    np.testing.assert_allclose(v[hold:, BACKGROUND] - v[hold:, LEADER], np.array(w.v_front) - np.array(w.v_lead),
+                               atol=2 * tol, rtol=0)
+    # the settle: both hold the leader's first recorded speed at the first recorded gap
+    np.testing.assert_allclose(gap[:hold, LEADER], w.gap[0], atol=tol, rtol=0)
+    np.testing.assert_allclose(v[:hold, LEADER], w.v_lead[0], atol=tol, rtol=0)
+    np.testing.assert_allclose(v[:hold, BACKGROUND], w.v_lead[0], atol=tol, rtol=0)
+    # the followers start at the desired gap at the leader's initial speed
+    desired = SdhlConfig().vehicle.desired_gap
+    assert gap[0, 2] == pytest.approx(desired, abs=tol) and gap[0, 3] == pytest.approx(desired, abs=tol)
+    assert v[0, 2] == pytest.approx(w.v_lead[0], abs=tol) and v[0, 3] == pytest.approx(w.v_lead[0], abs=tol)
+    assert rec["metrics"]["collisions"] == [0, 0]
+
+
+def test_windows_cut_long_records_and_join_a_short_tail() -> None:
+    need(ASTAZERO)
+    from hil_sim.calib_data import load_pairs
+
+    pair = load_pairs([ASTAZERO], [2])[0]  # 1576.9 s
+    ws = human_windows([pair], window=300.0)
+    assert [w.start for w in ws] == [0.0, 300.0, 600.0, 900.0, 1200.0, 1500.0]
+    assert ws[-1].duration == pytest.approx(pair.duration - 1500.0)
+    # contiguous: each window starts on the sample the previous one ended on
+    for a, b in zip(ws, ws[1:]):
+        assert a.v_lead[-1] == b.v_lead[0] and a.gap[-1] == b.gap[0]
+    joined = human_windows([pair], window=520.0)  # 1576.9 = 3 x 520 + 16.9: the tail joins the third window
+    assert len(joined) == 3 and joined[-1].duration == pytest.approx(pair.duration - 1040.0)
+
+
+# -- a tiny grid through the CLI ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny(build_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    need(NGSIM)
+    out = tmp_path_factory.mktemp("human") / "out"
+    proc = run_cli("--grid", "human", "--data", str(NGSIM), "--pairs", "72,95", "--duration", "25", "--out",
+                   str(out), "--tree-sizes", "10,50", "--build-dir", str(build_dir), "--json", "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["runs_planned"] == 4 and summary["runs_failed"] == 0
+    return out
+
+
+def test_tiny_human_grid_writes_the_json_contract(tiny: Path) -> None:
+    doc = json.loads((tiny / "metrics.json").read_text())
+    assert doc["campaign"]["grid"] == "human" and doc["campaign"]["seeds"] == 1
+    runs = doc["runs"]
+    assert sorted((r["pair"], r["controller"]) for r in runs) == [
+        (72, "baseline"), (72, "sdhl"), (95, "baseline"), (95, "sdhl")]
+    for r in runs:
+        m = r["metrics"]
+        assert r["case"] == "human" and r["source"] == "ngsim_i80_precise_pairs" and r["window"] == [0.0, 15.0]
+        assert m["collisions"] == [0, 0]
+        assert len(m["solver_failures"]) == 2 and all(isinstance(x, int) for x in m["solver_failures"])
+        assert len(m["max_inverse_ttc"]) == 2 and len(m["min_ttc"]) == 2
+        for ttc, inv in zip(m["min_ttc"], m["max_inverse_ttc"]):
+            assert (ttc is None and inv <= 0) or ttc == pytest.approx(1.0 / inv)
+        assert set(m["time_in_mode"]) >= {"SDHL", "ACC", "STOP"}
+        assert sum(v[0] for v in m["time_in_mode"].values()) == pytest.approx(SETTLE + 15.0)
+        p = m["prediction"]
+        assert p["horizon_s"] == 1.0 and p["scored_steps"] == 15 / 0.1 - 10 + 1
+        assert set(p["rmse_1s"]) == {"v_leader", "radar_gap"}
+        if r["controller"] == "sdhl":
+            for score in ("nll_1s", "coverage50_1s", "coverage90_1s"):
+                assert set(p[score]) == {"v_leader", "radar_gap"}
+            for var in ("v_leader", "radar_gap"):
+                assert 0.0 <= p["coverage50_1s"][var] <= p["coverage90_1s"][var] <= 1.0
+                assert math.isfinite(p["nll_1s"][var])
+        else:
+            assert p["nll_1s"] is None and p["coverage50_1s"] is None and p["coverage90_1s"] is None
+    paired = [a for a in doc["aggregate"] if a["controller"] == "sdhl-baseline"]
+    assert len(paired) == 2 and "min_ttc.f1" in paired[0]["paired"]
+    keys = [h["key"] for h in doc["headline"]]
+    assert keys[:4] == ["min_gap.f1", "min_gap.f2", "min_ttc.f1", "min_ttc.f2"]
+    h = doc["headline"][0]
+    assert h["all"]["n_cells"] == 2
+    assert doc["checks"]["sdhl"]["prediction"]["scored_steps"] == 2 * 141
+    assert doc["checks"]["sdhl"]["leader_contacts"] == 0
+    report = (tiny / "report.md").read_text()
+    assert "## Human grid: safety and prediction" in report and "inside central 90 %" in report
+    assert (tiny / "fig_human_paired.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_tiny_human_grid_resumes(tiny: Path, build_dir: Path) -> None:
+    proc = run_cli("--grid", "human", "--data", str(NGSIM), "--pairs", "72,95", "--duration", "25", "--out",
+                   str(tiny), "--tree-sizes", "10,50", "--build-dir", str(build_dir), "--json", "--no-progress",
+                   "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["runs_reused"] == 4 and summary["runs_executed_now"] == 0
+
+
+# -- malformed input ---------------------------------------------------------------------------------------------
+
+HEADER = "pair_id,t,v_leader,a_leader,v_follower,a_follower,gap\n"
+
+
+def _csv(tmp_path: Path, rows: list[str], header: str = HEADER) -> Path:
+    path = tmp_path / "pairs.csv"
+    path.write_text(header + "".join(r + "\n" for r in rows))
+    return path
+
+
+def _good_rows(n: int = 40, gap: float = 20.0) -> list[str]:
+    return [f"1,{0.1 * i:.1f},10.0,0.0,10.0,0.0,{gap}" for i in range(n)]
+
+
+@pytest.mark.parametrize("what, make, fields", [
+    ("NaN gap", lambda rows: rows[:5] + ["1,0.5,10.0,0.0,10.0,0.0,nan"] + rows[6:], ("column gap",)),
+    ("not a number", lambda rows: rows[:5] + ["1,0.5,ten,0.0,10.0,0.0,20"] + rows[6:], ("column v_leader",)),
+    ("time backwards", lambda rows: rows[:5] + ["1,0.2,10.0,0.0,10.0,0.0,20"] + rows[6:], ("column t",)),
+    ("zero gap", lambda rows: rows[:5] + ["1,0.5,10.0,0.0,10.0,0.0,0.0"] + rows[6:], ("column gap", "pair 1")),
+])
+def test_a_malformed_csv_exits_2_with_one_line(tmp_path: Path, what: str, make, fields: tuple[str, ...]) -> None:
+    path = _csv(tmp_path, make(_good_rows()))
+    _one_line_exit_2(run_cli("--grid", "human", "--data", str(path), "--out", str(tmp_path / "o")), *fields)
+
+
+def test_missing_column_unknown_pair_and_bad_ids_exit_2(tmp_path: Path) -> None:
+    bad = _csv(tmp_path, [r.rsplit(",", 1)[0] for r in _good_rows()], header=HEADER.replace(",gap", ""))
+    _one_line_exit_2(run_cli("--grid", "human", "--data", str(bad), "--out", str(tmp_path / "o")), "column gap")
+    good = tmp_path / "good.csv"
+    good.write_text(HEADER + "".join(r + "\n" for r in _good_rows()))
+    _one_line_exit_2(run_cli("--grid", "human", "--data", str(good), "--pairs", "7", "--out", str(tmp_path / "o")),
+                     "--pairs")
+    _one_line_exit_2(run_cli("--grid", "human", "--data", str(good), "--pairs", "x-2", "--out",
+                             str(tmp_path / "o")), "--pairs")
+    _one_line_exit_2(run_cli("--grid", "human", "--data", str(good), "--followers", "0", "--out",
+                             str(tmp_path / "o")), "--followers")
+
+
+# -- standstill and stop-and-go ----------------------------------------------------------------------------------
+
+
+def test_a_stop_and_go_record_to_standstill_runs_without_contact(build_dir: Path) -> None:
+    """NGSIM pair 78: both recorded cars stop (0.0 m/s) and go again; the record itself never touches, and
+    neither controller's followers do; every command stays inside its bounds."""
+    need(NGSIM)
+    cell = ev.human_cells(load_human_windows([NGSIM], [78]))[0]
+    assert min(cell.human.v_lead) == 0.0 and min(cell.human.v_front) < 0.01
+    st = settings(build_dir)
+    for controller in ("sdhl", "baseline"):
+        rec = ev.execute_run(ev.RunSpec(cell, controller, 0), st)
+        m = rec["metrics"]
+        assert [c for c in m["collisions_detail"] if c["rear"] == 1] == [], "the recording itself touched"
+        assert m["collisions"] == [0, 0] and m["follower_collisions_whole_run"] == 0
+        assert m["commands_out_of_bounds"] == 0
+        assert m["min_gap"][0] > 0.5 and m["min_gap"][1] > 0.5
+        assert m["steps"] == round((SETTLE + cell.human.duration) / 0.1)
+        assert m["prediction"]["scored_steps"] > 0
+
+
+# -- prediction scores against an independent computation --------------------------------------------------------
+
+
+def _reference_prediction(tree: dict, steps: int, dt: float, v_bg: float, a_now: float) -> tuple[float, ...]:
+    """The residual-mass mixture built node by node, each shallow node moved forward by fine time stepping of
+    constant acceleration with a stop at zero speed (not the closed form of the code under test)."""
+    n = len(tree["parent"])
+    children = {i: [j for j in range(n) if tree["parent"][j] == i] for i in range(n)}
+    atoms = []
+    for i in range(n):
+        d = tree["depth"][i]
+        if d > steps:
+            continue
+        w = tree["prob"][i] if d == steps else tree["prob"][i] - sum(tree["prob"][j] for j in children[i])
+        if w <= 0:
+            continue
+        v, gap = tree["v_leader"][i], tree["radar_gap"][i]
+        a = a_now if tree["parent"][i] < 0 else tree["a_leader"][i]
+        sub = 20000
+        h = (steps - d) * dt / sub
+        for _ in range(sub):
+            v_next = max(v + a * h, 0.0)
+            gap += v_bg * h - 0.5 * (v + v_next) * h
+            v = v_next
+        atoms.append((w, v, gap))
+    W = sum(w for w, _, _ in atoms)
+    mv = sum(w * v for w, v, _ in atoms) / W
+    mg = sum(w * g for w, _, g in atoms) / W
+    sv = math.sqrt(sum(w * (v - mv) ** 2 for w, v, _ in atoms) / W)
+    sg = math.sqrt(sum(w * (g - mg) ** 2 for w, _, g in atoms) / W)
+    return mv, sv, mg, sg
+
+
+HAND_TREE = {
+    # root; three branches at depth 1 (0.2 + 0.5 + 0.3); the middle one grows to depth 3 with one child each time
+    # (residual masses 0.5 - 0.4 and 0.4 - 0.4 = 0), the last one has one child at depth 2 that brakes to a stop
+    "parent": [-1, 0, 0, 0, 2, 4, 3],
+    "depth": [0, 1, 1, 1, 2, 3, 2],
+    "prob": [1.0, 0.2, 0.5, 0.3, 0.4, 0.4, 0.1],
+    "a_leader": [0.0, -2.0, 0.5, 1.5, 0.4, 0.2, -6.0],
+    "v_leader": [2.0, 1.8, 2.05, 2.15, 2.09, 2.11, 1.6],
+    "radar_gap": [12.0, 12.1, 12.05, 12.0, 12.1, 12.15, 12.2],
+}
+
+
+def test_tree_prediction_matches_an_independent_mixture() -> None:
+    for steps in (3, 10):
+        got = tree_prediction(HAND_TREE, steps, 0.1, v_background=2.3, a_leader_now=0.7)
+        ref = _reference_prediction(HAND_TREE, steps, 0.1, 2.3, 0.7)
+        np.testing.assert_allclose(got[:4], ref, rtol=0, atol=2e-5)
+        assert got[4] == 3
+    # the full-depth chain of the baseline is a point: no spread
+    chain = {"parent": [-1, 0, 1], "depth": [0, 1, 2], "prob": [1.0, 1.0, 1.0], "a_leader": [0.3, 0.3, 0.3],
+             "v_leader": [10.0, 10.03, 10.06], "radar_gap": [20.0, 20.0, 20.0]}
+    mv, sv, mg, sg, _ = tree_prediction(chain, 2, 0.1, 10.0, 0.3)
+    assert (mv, mg) == (10.06, 20.0) and sv == 0.0 and sg == 0.0
+
+
+def test_gaussian_scores_match_scipy() -> None:
+    rng = np.random.default_rng(4)
+    mu = rng.normal(0, 3, 200)
+    sd = rng.uniform(0.0, 2.0, 200)
+    sd[:7] = 0.0  # point predictions: scored with the floor
+    y = mu + rng.normal(0, 1.0, 200)
+    got = gaussian_scores(mu, sd, y)
+    s = np.maximum(sd, PREDICTION_SD_FLOOR)
+    assert got["nll"] == pytest.approx(float(np.mean(-stats.norm.logpdf(y, mu, s))), rel=1e-12)
+    lo50, hi50 = stats.norm.interval(0.5, mu, s)
+    lo90, hi90 = stats.norm.interval(0.9, mu, s)
+    assert got["coverage50"] == pytest.approx(float(np.mean((y >= lo50) & (y <= hi50))))
+    assert got["coverage90"] == pytest.approx(float(np.mean((y >= lo90) & (y <= hi90))))
+    assert got["rmse"] == pytest.approx(float(np.sqrt(np.mean((y - mu) ** 2))))
+    assert got["degenerate"] == int(np.count_nonzero(sd < PREDICTION_SD_FLOOR)) >= 7
