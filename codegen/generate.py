@@ -19,7 +19,8 @@ from string import Template
 
 import numpy as np
 
-from sdhl_runtime.config import BRANCHINGS, GENERATOR_VERSION, MODELS, SdhlConfig, spec_hash
+from sdhl_runtime.config import (BRANCHINGS, GENERATOR_VERSION, ISO15622_ENVELOPE, LIMITS, MODELS, SdhlConfig,
+                                 spec_hash)
 from sdhl_runtime.driver_model import gauss_hermite
 from sdhl_runtime.errors import InternalError
 
@@ -68,6 +69,9 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         dt=repr(v.dt),
         a_min=repr(v.a_min),
         a_max=repr(v.a_max),
+        limits_id=LIMITS.index(v.limits),
+        **{f"lim_{k}_{end}": repr(val) for end, row in zip(("slow", "fast"), ISO15622_ENVELOPE)
+           for k, val in zip(("v", "lo", "hi"), row)},
         v0=repr(d.v0),
         beta=repr(d.beta),
         s_c=repr(d.s_c),

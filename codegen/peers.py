@@ -110,7 +110,7 @@ def slack_form(config: SdhlConfig, state: ControllerInput) -> SlackQP:
         cost[i - 1] = config.hinge_weight * t.prob[i]
         off[i - 1] = qp.free[i][GAP_ERR_PRED] - config.weights.e
         Gg[i - 1, :D] = qp.G[i][GAP_ERR_PRED, :D]
-    return SlackQP(H, g, cost, Gg, off, config.vehicle.a_min, config.vehicle.a_max, D)
+    return SlackQP(H, g, cost, Gg, off, *config.vehicle.command_bounds(state.v), D)
 
 
 def _full_U(x: np.ndarray, depth: int) -> np.ndarray:

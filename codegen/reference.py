@@ -135,6 +135,7 @@ class NodeQP:
     G: np.ndarray  # (n, 5, N) input responses, G[0] = 0
     n_inputs: int  # inputs that some node depends on (= tree depth)
     config: SdhlConfig
+    bounds: tuple[float, float] = (-np.inf, np.inf)  # the command bounds at the state's ego speed
 
     def states(self, U: np.ndarray) -> np.ndarray:
         """Simulate every node along the tree with inputs U (independent of ``free``/``G``)."""
@@ -217,7 +218,7 @@ def node_qp(config: SdhlConfig, s: ControllerInput, tree: ReferenceTree | None =
         free[i] = model.A @ free[p] + model.C @ np.array([tree.a_leader[i], tree.a_pred[i]])
         G[i] = model.A @ G[p]
         G[i][:, tree.depth[p]] += model.B
-    return NodeQP(tree, free, G, tree.max_depth, config)
+    return NodeQP(tree, free, G, tree.max_depth, config, config.vehicle.command_bounds(s.v))
 
 
 @dataclass
@@ -266,9 +267,9 @@ def solve_reference(qp: NodeQP, tol: float = 1e-11) -> ReferenceSolution:
         r = np.zeros(nv)
         r[k] = 1.0
         rows.append(r)
-        rhs.append(cfg.vehicle.a_max)
+        rhs.append(qp.bounds[1])
         rows.append(-r)
-        rhs.append(-cfg.vehicle.a_min)
+        rhs.append(-qp.bounds[0])
     A = sp.csc_matrix(np.array(rows))
     settings = clarabel.DefaultSettings()
     settings.verbose = False

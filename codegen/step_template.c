@@ -51,6 +51,13 @@
 static const double DT = $dt;
 static const double AMIN = $a_min;
 static const double AMAX = $a_max;
+/* Limits profile of the command (the QP's box): 0 "paper", [AMIN, AMAX] at every speed; 1 "iso15622", ISO 15622's
+ * speed-dependent envelope, [LIM_LO_SLOW, LIM_HI_SLOW] below LIM_V_SLOW and [LIM_LO_FAST, LIM_HI_FAST] above
+ * LIM_V_FAST, linear in the ego speed between. AMIN/AMAX stay the support of the leader's acceleration. */
+#define LIMITS $limits_id
+static const double LIM_V_SLOW = $lim_v_slow, LIM_V_FAST = $lim_v_fast;
+static const double LIM_LO_SLOW = $lim_lo_slow, LIM_HI_SLOW = $lim_hi_slow, LIM_LO_FAST = $lim_lo_fast,
+                    LIM_HI_FAST = $lim_hi_fast;
 static const double V0 = $v0;
 static const double BETA = $beta;
 static const double SC = $s_c;
@@ -133,6 +140,7 @@ typedef struct {
     double row_off[NMAX], row_cost[NMAX];
     /* IPM iterates: U, t, slacks and multipliers of (hinge rows | t >= 0 | U >= lb | U <= ub) */
     double U[NV], t[NMAX], U_best[NV], kkt, kkt_best;
+    double lb, ub; /* this step's command bounds (the limits profile at the ego speed) */
     int ipm_iter_cap; /* 0: IPM_MAX_ITER; set by ${prefix}_set_ipm_iter_cap (tests force the backup with it) */
     double s[NCON_MAX], lam[NCON_MAX], ds[NCON_MAX], dlam[NCON_MAX], rp[NCON_MAX], rc[NCON_MAX];
     /* per iteration: 1/s of every constraint; per hinge row 1/(d1 + d2) and d1/(d1 + d2), d = lam/s */
@@ -590,8 +598,8 @@ static void residuals(ws_t *w) {
         }
     }
     for (k = 0; k < n; ++k) {
-        w->rp[ob + k] = w->U[k] - AMIN - w->s[ob + k];
-        w->rp[ou + k] = AMAX - w->U[k] - w->s[ou + k];
+        w->rp[ob + k] = w->U[k] - w->lb - w->s[ob + k];
+        w->rp[ou + k] = w->ub - w->U[k] - w->s[ou + k];
     }
 }
 
@@ -727,10 +735,10 @@ static int solve_qp(ws_t *w, int *iters) {
     for (k = 0; k < n; ++k) w->U[k] = -w->g[k];
     chol_solve(w->K, w->K_inv_diag, n, w->U);
     for (k = 0; k < n; ++k) {
-        double margin = 0.1 * (AMAX - AMIN);
-        w->U[k] = clampd(w->U[k], AMIN + margin, AMAX - margin);
-        w->s[ob + k] = w->U[k] - AMIN;
-        w->s[ou + k] = AMAX - w->U[k];
+        double margin = 0.1 * (w->ub - w->lb);
+        w->U[k] = clampd(w->U[k], w->lb + margin, w->ub - margin);
+        w->s[ob + k] = w->U[k] - w->lb;
+        w->s[ou + k] = w->ub - w->U[k];
         w->lam[ob + k] = gscale;
         w->lam[ou + k] = gscale;
     }
@@ -853,7 +861,7 @@ static double objective(ws_t *w) {
 /* The condensed QP of the workspace solved by the backup (DAQP) into w->U; DAQP's exit flag (> 0: solved). */
 static int backup_solve(ws_t *w, int *iters) {
     return ${prefix}_backup_qp(w->n_u, RISK_CVAR, w->g_eta, w->nh, N_H, w->H, w->g, &GAP_ROW[0][0], w->h_start,
-                               w->h_off, w->h_cost, AMIN, AMAX, w->U, w->t, iters);
+                               w->h_off, w->h_cost, w->lb, w->ub, w->U, w->t, iters);
 }
 
 /* The last step's condensed QP solved again by the backup alone (the like-for-like peer of `sdhl profile`):
@@ -870,6 +878,17 @@ int ${prefix}_solve_backup(void *workspace, double *U_out, double *out) {
 }
 #endif
 
+/* The command bounds at ego speed v under the limits profile; exported for the runtime and the tests. */
+void ${prefix}_command_bounds(double v, double *lo, double *hi) {
+    if (LIMITS == 1) {
+        double f = clampd((v - LIM_V_SLOW) / (LIM_V_FAST - LIM_V_SLOW), 0.0, 1.0);
+        *lo = LIM_LO_SLOW + f * (LIM_LO_FAST - LIM_LO_SLOW);
+        *hi = LIM_HI_SLOW + f * (LIM_HI_FAST - LIM_HI_SLOW);
+    } else {
+        *lo = AMIN;
+        *hi = AMAX;
+    }
+}
 /* ---------------------------------------------------------------- the step */
 
 /* Input layout (double in[]): follower_index, v, a, v_L, a_L, gap_to_ego (h_L), radar_gap (s),
@@ -889,6 +908,7 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     x0[2] = DESIRED_GAP - in[IN_GAP_P];
     x0[3] = in[IN_VP] - in[IN_V];
     x0[4] = in[IN_A];
+    ${prefix}_command_bounds(in[IN_V], &w->lb, &w->ub);
     grow_tree(w, in);
     t1 = now_us();
     aggregate(w);
@@ -915,7 +935,7 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     }
 #endif
     t3 = now_us();
-    for (k = 0; k < w->n_u; ++k) U_out[k] = clampd(w->U[k], AMIN, AMAX);
+    for (k = 0; k < w->n_u; ++k) U_out[k] = clampd(w->U[k], w->lb, w->ub);
     for (k = w->n_u; k < N_H; ++k) U_out[k] = w->n_u > 0 ? U_out[w->n_u - 1] : 0.0;
     for (k = 0; k < w->n_u; ++k) w->U[k] = U_out[k];
     info[INFO_U0] = U_out[0];

@@ -164,6 +164,11 @@ class TreeSpec:
         _check_int("tree.n_max", self.n_max, 2, 5000)
 
 
+LIMITS = ("paper", "iso15622")
+# ISO 15622 (ACC) acceleration envelope: (speed, lower, upper) at the low- and high-speed ends, linear between
+ISO15622_ENVELOPE = ((5.0, -5.0, 4.0), (20.0, -3.5, 2.0))
+
+
 @dataclass(frozen=True)
 class Vehicle:
     """Vehicle and actuator parameters shared by the controller and the simulator."""
@@ -174,6 +179,9 @@ class Vehicle:
     a_max: float = 3.0
     desired_gap: float = 15.0  # m, bumper-to-bumper gap to the predecessor
     vehicle_length: float = 4.5  # m (not in the paper)
+    # the command bounds: "paper" ([a_min, a_max] at every speed) or "iso15622" (ISO 15622's envelope: -5..4 m/s^2
+    # below 5 m/s, -3.5..2 m/s^2 above 20 m/s, linear between; see command_bounds)
+    limits: str = "paper"
 
     def __post_init__(self) -> None:
         positive_number("vehicle.dt", self.dt)
@@ -184,6 +192,23 @@ class Vehicle:
             raise ConfigError("vehicle.a_min", f"need a_min < 0 < a_max, got [{a_min}, {a_max}]")
         positive_number("vehicle.desired_gap", self.desired_gap)
         positive_number("vehicle.vehicle_length", self.vehicle_length)
+        if self.limits not in LIMITS:
+            raise ConfigError("vehicle.limits", f"must be one of {', '.join(LIMITS)}, got {self.limits!r}")
+
+    def command_bounds(self, v: float) -> tuple[float, float]:
+        """The command bounds at ego speed ``v`` under the limits profile (the compiled step has the same)."""
+        if self.limits == "paper":
+            return self.a_min, self.a_max
+        (v_slow, lo_slow, hi_slow), (v_fast, lo_fast, hi_fast) = ISO15622_ENVELOPE
+        f = min(max((v - v_slow) / (v_fast - v_slow), 0.0), 1.0)
+        return lo_slow + f * (lo_fast - lo_slow), hi_slow + f * (hi_fast - hi_slow)
+
+    @property
+    def command_envelope(self) -> tuple[float, float]:
+        """The widest command bounds over all speeds: what a receiver may see."""
+        if self.limits == "paper":
+            return self.a_min, self.a_max
+        return min(p[1] for p in ISO15622_ENVELOPE), max(p[2] for p in ISO15622_ENVELOPE)
 
     def desired_leader_gap(self, follower_index: int) -> float:
         """h_L* of follower k: k gaps plus the k-1 vehicles in between."""
@@ -253,6 +278,7 @@ class SdhlConfig:
             "cvar_alpha": w.cvar_alpha,
             "a_min": v.a_min,
             "a_max": v.a_max,
+            "limits": v.limits,
             "desired_gap": v.desired_gap,
             "vehicle_length": v.vehicle_length,
             "driver": {
@@ -318,4 +344,6 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
     risk = {k: data[k] for k in ("risk", "cvar_alpha") if k in data}
     if risk:
         config = dataclasses.replace(config, weights=dataclasses.replace(config.weights, **risk))
+    if "limits" in data:
+        config = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=data["limits"]))
     return config

@@ -161,8 +161,8 @@ class Controller:
         self._discretise_fn.argtypes = (ctypes.c_double, ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p)
         self._args = (ctypes.addressof(self._in), ctypes.addressof(self._U), ctypes.addressof(self._info),
                       ctypes.addressof(self._ws))
-        self.a_min = self.config.vehicle.a_min
-        self.a_max = self.config.vehicle.a_max
+        # the widest command bounds (the limits profile's envelope): every command the step returns is inside
+        self.a_min, self.a_max = self.config.vehicle.command_envelope
 
     # -- the hot path ---------------------------------------------------------------------------------------
 

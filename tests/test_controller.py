@@ -466,3 +466,31 @@ def test_cvar_alpha_out_of_range_is_refused():
             Weights(risk="cvar", cvar_alpha=bad)
     with pytest.raises(ConfigError, match="weights.risk"):
         Weights(risk="var")
+
+
+def test_iso15622_limits_bound_the_plan_by_speed_and_match_the_reference():
+    """limits: iso15622 -- the QP's box follows ISO 15622's envelope at the ego speed (-5..4 below 5 m/s,
+    -3.5..2 above 20 m/s, linear between); the compiled bounds equal the config's; the step equals Clarabel."""
+    import ctypes
+
+    config = dataclasses.replace(SDHL, vehicle=dataclasses.replace(SDHL.vehicle, limits="iso15622"))
+    ctrl = controller(config)
+    fn = getattr(ctrl._lib, f"{config.solver_name}_command_bounds")
+    fn.argtypes = (ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p)
+    lo, hi = ctypes.c_double(), ctypes.c_double()
+    for v, want in ((0.0, (-5.0, 4.0)), (5.0, (-5.0, 4.0)), (12.5, (-4.25, 3.0)), (20.0, (-3.5, 2.0)),
+                    (33.0, (-3.5, 2.0))):
+        fn(v, ctypes.byref(lo), ctypes.byref(hi))
+        assert (lo.value, hi.value) == pytest.approx(want, abs=1e-12)
+        assert config.vehicle.command_bounds(v) == pytest.approx(want, abs=1e-12)
+    assert config.vehicle.command_envelope == (-5.0, 4.0)
+    at_bound = 0
+    for s in [*STATES[:80], *_kink_sweep(40, seed=5)]:
+        r = ctrl.step(s)
+        assert r.ok, r.status
+        lo_v, hi_v = config.vehicle.command_bounds(s.v)
+        assert all(lo_v - 1e-9 <= u <= hi_v + 1e-9 for u in r.U)
+        at_bound += any(abs(u - lo_v) < 1e-6 or abs(u - hi_v) < 1e-6 for u in r.U[:r.depth])
+        ref = solve_reference(node_qp(config, s))
+        assert abs(r.u0 - ref.U[0]) <= 1e-6 and r.objective == pytest.approx(ref.objective, rel=1e-8)
+    assert at_bound >= 20
