@@ -44,7 +44,7 @@ import signal
 import threading
 import time
 import uuid
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any, Callable, Iterable, Sequence
@@ -79,6 +79,7 @@ _RATE_ABS = 40.0
 # Fault flags that reveal a fault (FRAME_REJECTED duplicates the rejections, which are recorded by reason).
 _EVIDENCE_FLAGS = tuple(f for f in Fault if f and f is not Fault.FRAME_REJECTED)
 _COMMAND_RESOLUTION = 0.005  # half the 0.01 m/s^2 step of AccelDesired
+_LAYER_MEMORY = 10  # steps a safety-layer command is recognised for (a delayed or replayed frame may carry it)
 
 
 def _sat(x: float, lo: float, hi: float) -> float:
@@ -207,7 +208,8 @@ class SilRun:
         self._csv_writer: Any = None
         self._rows_written = 0
         self.commands_checked = 0
-        self._layer_set: dict[int, bool] = {}  # follower -> its safety layer set this step's command
+        # follower -> the commands its safety layer set in the last few steps (a delayed frame may carry one)
+        self._layer_set: dict[int, deque[float]] = {}
         self.commands_out_of_bounds: list[dict[str, Any]] = []
         self.node_exceptions = 0
         # (t, follower, what): rejections by reason, fault flags, mode changes, lost frames, actuator alarms and
@@ -270,7 +272,9 @@ class SilRun:
                 self.commands_checked += 1
                 vmin, vmax = self.config.vehicle.a_min, self.config.vehicle.a_max
                 node = self._node_by_k.get(m.index)
-                if self._layer_set.get(m.index) and node is not None and node.safety is not None:
+                recent = self._layer_set.get(m.index, ())
+                if node is not None and node.safety is not None and any(
+                        abs(m.accel - u) <= _COMMAND_RESOLUTION for u in recent):
                     vmin = node.safety.params.a_emergency  # only the safety layer may brake below a_min
                 if not vmin - _COMMAND_RESOLUTION <= m.accel <= vmax + _COMMAND_RESOLUTION:
                     self.commands_out_of_bounds.append({"t": self.world.t, "follower": m.index, "accel": m.accel})
@@ -348,7 +352,8 @@ class SilRun:
                 self.node_exceptions += 1
                 raise NodeError(runner.node.k, t, exc) from exc
             d = runner.node.last_safety
-            self._layer_set[runner.node.k] = d is not None and d.intervened
+            if d is not None and d.intervened:
+                self._layer_set.setdefault(runner.node.k, deque(maxlen=_LAYER_MEMORY)).append(runner.node.last_command)
             r = runner.node.last_result
             if r is not None:
                 self.depths.append(r.depth)

@@ -264,9 +264,14 @@ def test_commands_below_a_min_count_out_of_bounds_unless_the_layer_set_them(buil
     """The SIL's bounds check: [a_emergency, a_max] for a command the layer set, [a_min, a_max] for any other."""
     run, _ = _emergency_stop(build_dir, "baseline", -9.0, safety=True)
     assert run.commands_out_of_bounds == []
-    run._layer_set = {1: False, 2: False}  # noqa: SLF001 - as if the layer had not set them
     enc = can_dbc.Encoder()
-    run._take_commands([enc.encode(can_dbc.AccelCommand(1, -7.0, can_dbc.Mode.SDHL))], set())  # noqa: SLF001
+    layer_set = run._layer_set[1][-1]  # noqa: SLF001 - a command follower 1's layer set
+    assert layer_set < -5.0
+    run._take_commands([enc.encode(can_dbc.AccelCommand(1, layer_set, can_dbc.Mode.SDHL))], set())  # noqa: SLF001
+    assert run.commands_out_of_bounds == []
+    recent = run._layer_set[1]  # noqa: SLF001
+    other = next(u for u in (-5.5, -5.63, -6.17, -7.29, -8.41) if all(abs(u - r) > 0.02 for r in recent))
+    run._take_commands([enc.encode(can_dbc.AccelCommand(1, other, can_dbc.Mode.SDHL))], set())  # noqa: SLF001
     assert len(run.commands_out_of_bounds) == 1
 
 
