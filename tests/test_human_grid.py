@@ -148,7 +148,10 @@ def test_tiny_human_grid_writes_the_json_contract(tiny: Path) -> None:
         assert set(m["time_in_mode"]) >= {"SDHL", "ACC", "STOP"}
         assert sum(v[0] for v in m["time_in_mode"].values()) == pytest.approx(SETTLE + 15.0)
         p = m["prediction"]
-        assert p["horizon_s"] == 1.0 and p["scored_steps"] == 15 / 0.1 - 10 + 1
+        # every SDHL-mode step of follower 1 from the settle on whose truth 1 s later is in the run (15 s: 141);
+        # the steps in ACC/STOP (here the 0.3 s after the record starts, see docs/evaluation.md) are not scored
+        fallback = round((m["time_in_mode"]["ACC"][0] + m["time_in_mode"]["STOP"][0]) / 0.1)
+        assert p["horizon_s"] == 1.0 and p["scored_steps"] == 141 - fallback
         assert set(p["rmse_1s"]) == {"v_leader", "radar_gap"}
         if r["controller"] == "sdhl":
             for score in ("nll_1s", "coverage50_1s", "coverage90_1s"):
@@ -164,7 +167,8 @@ def test_tiny_human_grid_writes_the_json_contract(tiny: Path) -> None:
     assert keys[:4] == ["min_gap.f1", "min_gap.f2", "min_ttc.f1", "min_ttc.f2"]
     h = doc["headline"][0]
     assert h["all"]["n_cells"] == 2
-    assert doc["checks"]["sdhl"]["prediction"]["scored_steps"] == 2 * 141
+    assert doc["checks"]["sdhl"]["prediction"]["scored_steps"] == sum(
+        r["metrics"]["prediction"]["scored_steps"] for r in runs if r["controller"] == "sdhl")
     assert doc["checks"]["sdhl"]["leader_contacts"] == 0
     report = (tiny / "report.md").read_text()
     assert "## Human grid: safety and prediction" in report and "inside central 90 %" in report
