@@ -209,7 +209,7 @@ class Plant:
             if now >= deadline:
                 return
             try:
-                msg = self.bus.recv(timeout=min((deadline - now) / 1e9, 0.01))
+                msg = self.bus.recv(timeout=min((deadline - now) / 1e9, 0.05))
             except (can.CanError, OSError):
                 self.sim_rejected["recv_failed"] += 1
                 continue

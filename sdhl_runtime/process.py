@@ -15,7 +15,7 @@ fallback shaper, whatever the node checks) and adds what a car needs around it:
   interface is down nothing arrives, so the node's own freshness logic takes it to STOP within
   ``stale_periods`` (0.3 s) and back once fresh data arrive; each outage is recorded;
 * a candump log of every frame received and sent (flushed each period) and stats at the end; SIGTERM and
-  SIGINT end the run at the next receive timeout (at most 10 ms) with exit status 0.
+  SIGINT end the run at the next receive timeout (at most 50 ms) with exit status 0.
 
 Everything that waits or reads time is injected (``clock``, ``sleep``, the bus factory), so the tests drive a
 fake bus and a fake clock through outages without waiting.
@@ -330,7 +330,7 @@ class NodeProcess:
                                 wall=wall, log=log)
         trigger = can_dbc.frame_id(VehiclePosition, o.follower) if o.trigger else None
         self.runner = RealtimeRunner(node, self.bus, period_ns=self.period_ns, budget_ns=round(o.budget_ms * 1e6),
-                                     clock=clock, trigger_id=trigger)
+                                     clock=clock, trigger_id=trigger, poll_s=0.05)
         self.encoder = can_dbc.Encoder()
         self.realtime = RealtimeStatus()
         self.mode_steps: Counter = Counter()

@@ -104,15 +104,16 @@ class RealtimeRunner:
     starts more than a period after its deadline skips the windows it lost (``timing.late_starts`` counts them)
     instead of sending a burst of catch-up commands.
 
-    ``stop`` (set by a signal handler, say) ends the run within one receive timeout (at most 10 ms); frames from
+    ``stop`` (set by a signal handler, say) ends the run within one receive timeout (at most ``poll_s``); frames from
     ``extra()`` (a heartbeat) are sent after the node's own each step. Waiting happens in ``bus.recv``, so an
     injected clock and a fake bus test the timing logic without waiting.
     """
 
     def __init__(self, node: ControllerNode, bus: can.BusABC, period_ns: int | None = None,
                  budget_ns: int = 10_000_000, clock: Callable[[], int] = time.monotonic_ns,
-                 trigger_id: int | None = None) -> None:
+                 trigger_id: int | None = None, poll_s: float = 0.01) -> None:
         self.node = node
+        self.poll_s = poll_s
         self.bus = bus
         self.period_ns = period_ns or node.timing.period_ns
         self.clock = clock
@@ -141,7 +142,7 @@ class RealtimeRunner:
             now = self.clock()
             if now >= deadline:
                 return None
-            msg = self.bus.recv(timeout=min((deadline - now) / 1e9, 0.01))
+            msg = self.bus.recv(timeout=min((deadline - now) / 1e9, self.poll_s))
             if msg is None:
                 continue
             at = self.clock()

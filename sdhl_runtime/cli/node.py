@@ -66,17 +66,24 @@ def _check(args: argparse.Namespace) -> int:
 def run(args: argparse.Namespace) -> int:
     if args.check:
         return _check(args)
+    # A stop asked for while the library loads is honoured too: the loop then ends before its first step.
+    stop_requested: list[Any] = []
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop_requested.append(signum)
+        if proc is not None:
+            proc.request_stop()
+
+    proc: Any = None
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, on_signal)
     from ..jsonio import dumps
     from ..process import NodeProcess, enable_realtime
 
     options = _options(args)
     proc = NodeProcess(options)
-
-    def on_signal(signum: int, frame: Any) -> None:
+    if stop_requested:
         proc.request_stop()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, on_signal)
     realtime = enable_realtime(options.rt_priority)
     for line in realtime.messages:
         print(f"sdhl node: {line}", file=sys.stderr)
