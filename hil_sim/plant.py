@@ -168,6 +168,7 @@ class Plant:
         self.log_frames = 0
         self.stop = False
         self.waited_s = 0.0
+        self.realtime: dict[str, Any] = {"sched_fifo": False}  # what the caller got (sdhl plant --rt-priority)
         self._log: Any = None
         self._csv: IO[str] | None = None
         self._csv_writer: Any = None
@@ -393,6 +394,7 @@ class Plant:
             "commands_out_of_bounds_detail": self.commands_out_of_bounds[:20],
             "sim_rejected_frames": dict(self.sim_rejected), "plant_broadcast_lag_ms": _lag(self.broadcast_lag_ns),
             "can_frames_logged": self.log_frames, "waited_for_nodes_s": self.waited_s, "wall_time_s": wall_s,
+            "scheduling": self.realtime,
         })
         return m
 

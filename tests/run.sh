@@ -22,4 +22,4 @@ export SDHL_REQUIRE_TARGETS=1
 .venv/bin/python -m pytest -q -m corpus -p no:cacheprovider tests/test_corpus.py
 # Only the modules with vcan tests are collected: imports are slow under emulation.
 SDHL_VM_TIMEOUT=${SDHL_VM_TIMEOUT:-2400} tests/vcan/run_in_vm.sh .venv/bin/python -m pytest -q -m vcan \
-  -p no:cacheprovider -p no:hypothesispytest tests/test_vcan_smoke.py tests/test_sil.py
+  -p no:cacheprovider -p no:hypothesispytest tests/test_vcan_smoke.py tests/test_sil.py tests/test_vcan_multiprocess.py

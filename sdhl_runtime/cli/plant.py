@@ -31,6 +31,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--wait-nodes", type=float, default=0.0, metavar="S",
                    help="before the clock starts, wait up to S seconds for every follower's first command")
     p.add_argument("--out", type=Path, default=Path("build") / "plant", help="output folder (default build/plant)")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="run under SCHED_FIFO at priority N and lock memory, as a HIL rig would (if not permitted, "
+                        "says so and runs at normal priority)")
     add_driver_params(p)
     add_json(p)
     p.set_defaults(func=run)
@@ -70,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
                            config=config_from_args(args), out=args.out,
                            leader_gap=getattr(profile, "leader_gap", None), late_ms=args.late_ms,
                            wait_nodes_s=args.wait_nodes)
+    if args.rt_priority is not None and not 1 <= args.rt_priority <= 99:
+        raise ConfigError("--rt-priority", f"must be in 1..99, got {args.rt_priority}")
     plant = Plant(options)
 
     def on_signal(signum: int, frame: Any) -> None:
@@ -77,6 +82,13 @@ def run(args: argparse.Namespace) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, on_signal)
+    from sdhl_runtime.process import enable_realtime
+
+    realtime = enable_realtime(args.rt_priority)
+    for line in realtime.messages:
+        print(f"sdhl plant: {line}", file=sys.stderr)
+    plant.realtime = {"sched_fifo": realtime.realtime, "priority": realtime.priority,
+                      "memory_locked": realtime.memory_locked, "messages": realtime.messages}
     try:
         metrics = plant.run()
     finally:
