@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -11,6 +12,9 @@ from sdhl_runtime.config import DriverModel
 from .calib_data import Pair, one_step_samples
 from .calib_sim import TrajectoryBatch
 from .calibration import CalibrationResult, Z50, Z90, residuals, theta_of
+
+if TYPE_CHECKING:
+    from .calib_family import FamilyResult
 
 MAX_PAIRS = 4
 
@@ -124,3 +128,58 @@ def write_plots(result: CalibrationResult, out_dir: Path) -> list[Path]:
     plt.close(fig)
     written.append(path)
     return written
+
+
+def write_family_plot(result: "FamilyResult", out_dir: Path) -> Path:
+    """The leader-model family side by side, cross-validated, per horizon: RMSE of speed and gap, joint NLL, and
+    the 50/90 % coverage of speed and gap (targets dotted, the 0.85-0.95 band shaded); one row for the pooled
+    data and one per source file. Constant-acceleration extrapolation is the dashed black floor."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .calib_family import FLOOR
+
+    cv = result.cv
+    models = list(cv)
+    sources = list(next(iter(cv.values()))["by_source"])
+    rows = [("all pairs", {m: cv[m] for m in models})]
+    if len(sources) > 1:
+        rows += [(s, {m: cv[m]["by_source"][s] for m in models}) for s in sources]
+    panels = [("rmse_speed", "speed RMSE [m/s]"), ("rmse_gap", "gap RMSE [m]"), ("nll_joint", "NLL (v, s) joint"),
+              ("cov_speed", "speed coverage"), ("cov_gap", "gap coverage")]
+    fig, axes = plt.subplots(len(rows), len(panels), figsize=(4.0 * len(panels), 3.3 * len(rows)), squeeze=False)
+    colours = {m: c for m, c in zip([m for m in models if m != FLOOR], ("tab:red", "tab:orange", "tab:blue",
+                                                                       "tab:green"))}
+    for r, (title, sc) in enumerate(rows):
+        for c, (key, label) in enumerate(panels):
+            ax = axes[r, c]
+            for m in models:
+                per_k = sc[m]["per_k"]
+                t = (np.arange(len(per_k["rmse_gap"])) + 1) * result.pairs[0].dt
+                style = dict(color="k", ls="--", lw=1.3) if m == FLOOR else dict(color=colours[m], lw=1.3)
+                if key.startswith("cov"):
+                    q = key.split("_")[1]
+                    ax.plot(t, per_k[f"cov90_{q}"], label=f"{m} 90 %", **style)
+                    ax.plot(t, per_k[f"cov50_{q}"], alpha=0.6, **{**style, "lw": 0.9})
+                else:
+                    ax.plot(t, per_k[key], label=m, **style)
+            if key.startswith("cov"):
+                ax.axhspan(0.85, 0.95, color="0.85", zorder=0)
+                ax.axhline(0.9, color="0.4", ls=":")
+                ax.axhline(0.5, color="0.4", ls=":")
+                ax.set_ylim(0.0, 1.02)
+            ax.set_xlabel("horizon [s]")
+            ax.set_ylabel(label)
+            ax.grid(alpha=0.3)
+            if c == 0:
+                ax.set_title(title, loc="left", fontsize=10)
+        axes[r, 1].legend(fontsize=7)
+    axes[0, 4].legend(fontsize=7)
+    fig.suptitle("Leader models, cross-validated over pairs (HV at constant speed, as in the tree)")
+    fig.tight_layout()
+    path = out_dir / "family.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path

@@ -10,6 +10,7 @@ import csv
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -480,3 +481,237 @@ def test_cli_method_mle_gives_the_one_step_fit(tmp_path: Path, capsys: pytest.Ca
     # Synthetic data follow the model exactly, so the one-step MLE is consistent here too.
     assert stored["driver"]["beta"] == pytest.approx(TRUE.beta, rel=0.15)
     assert stored["driver"]["sigma0"] == pytest.approx(TRUE.sigma0, rel=0.05)
+
+
+# --- the leader-model family: multi-step predictive fit (issue 11) --------------------------------------------
+
+from hil_sim import calib_family as fam  # noqa: E402
+from sdhl_runtime.config import CALIBRATED_PARAMS, MODELS  # noqa: E402
+from sdhl_runtime.driver_model import branch_moments  # noqa: E402
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+FVDM_TRUE = DriverModel(model="fvdm", v0=22.0, beta=0.4, s_c=8.0, alpha=2.0, lam=0.6, sigma0=0.3)
+OU_TRUE = DriverModel(model="ou_fvdm", v0=22.0, beta=0.3, s_c=8.0, alpha=2.0, lam=0.8, tau_r=1.5, sigma0=0.15)
+
+
+def family_pair(pair_id: int, model: DriverModel, rng: np.random.Generator, v_hv: float,
+                seconds: float = 120.0) -> dict[str, np.ndarray]:
+    """A leader driven by ``model`` itself (the tree's recursion with Gaussian noise) behind a vehicle at the
+    constant speed ``v_hv``, starting 40 % off its equilibrium gap so that the transient excites the model."""
+    n = int(round(seconds / DT)) + 1
+    v, s, a = np.empty(n), np.empty(n), np.zeros(n)
+    v[0], s[0] = v_hv * 0.8, _equilibrium_gap(model, v_hv) * rng.choice([0.6, 1.4])
+    for k in range(n - 1):
+        mean, sd = branch_moments(model, v[k], s[k], DT, a[k], v_hv - v[k], -5.0, 3.0)
+        a[k + 1] = mean + sd * rng.normal()
+        s[k + 1] = s[k] + DT * (v_hv - v[k])
+        v[k + 1] = max(v[k] + DT * a[k + 1], 0.0)
+    v_l = np.full(n, v_hv)
+    return {"pair_id": np.full(n, pair_id), "t": np.arange(n) * DT, "v_leader": v_l, "a_leader": 0 * v_l,
+            "v_follower": v, "a_follower": a, "gap": s}
+
+
+def _family_pairs(model: DriverModel, seed: int) -> list[Pair]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, v_hv in enumerate([4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0, 7.0, 11.0, 15.0, 19.0]):
+        d = family_pair(200 + i, model, rng, v_hv)
+        out.append(Pair(int(d["pair_id"][0]), "synthetic_family.csv", d["t"], d["v_leader"], d["v_follower"],
+                        d["gap"], d["a_leader"], d["a_follower"]))
+    return out
+
+
+# The backward difference (a 0.1 s window) recovers the simulated acceleration exactly (v' = v + dt a'), and the
+# simulated records have no measurement noise, so the measurement-noise floor is set far below the model's spread.
+EXACT_A = fam.FamilySettings(accel_window_s=0.1, stride=4, progress=False, maxiter=200, obs_sd_v=1e-4,
+                             obs_sd_s=1e-4)
+
+
+@pytest.mark.parametrize("truth", [FVDM_TRUE, OU_TRUE], ids=["fvdm", "ou_fvdm"])
+def test_family_recovers_the_parameters_of_the_model_that_made_the_data(truth: DriverModel) -> None:
+    pairs = _family_pairs(truth, 3)
+    st = fam.prediction_starts(pairs, 10, EXACT_A.stride, EXACT_A.v_min, EXACT_A.accel_window_s)
+    fit = fam.fit_model(truth.model, st, EXACT_A, DT)
+    got = fit["params"]
+    assert got["sigma0"] == pytest.approx(truth.sigma0, rel=0.08)
+    assert got["lam"] == pytest.approx(truth.lam, rel=0.25)
+    assert got["beta"] == pytest.approx(truth.beta, rel=0.35)
+    if truth.model == "ou_fvdm":
+        assert got["tau_r"] == pytest.approx(truth.tau_r, rel=0.2)
+    # the curve itself: the fitted optimal velocity at the gaps the data visited
+    gaps = np.linspace(np.percentile(st.s, 10), np.percentile(st.s, 90), 20)
+    fitted = DriverModel(v0=got["v0"], s_c=got["s_c"], alpha=got["alpha"])
+    assert np.abs(optimal_velocity(fitted, gaps) - optimal_velocity(truth, gaps)).max() < 1.0
+    # and the truth scores no better than the fit on its own objective (the optimiser found the optimum)
+    space = fam.Space(truth.model)
+    f_true = fam.objective_values(truth.model, space, space.z({n: getattr(truth, n) for n in space.names}), st,
+                                  EXACT_A, DT)
+    assert fit["objective"] <= float(f_true[0]) + 1e-4
+
+
+def _monte_carlo(model: DriverModel, v: float, s: float, a: float, v_hv: float, n: int, k: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """k-step-ahead samples of (v, s) of the tree's recursion, drawn with the scalar branch_moments."""
+    vs, ss = np.empty(n), np.empty(n)
+    for i in range(n):
+        vi, si, ai = v, s, a
+        for _ in range(k):
+            mean, sd = branch_moments(model, vi, si, DT, ai, v_hv - vi, -5.0, 3.0)
+            ai = mean + sd * rng.normal()
+            si = si + DT * (v_hv - vi)
+            vi = max(vi + DT * ai, 0.0)
+        vs[i], ss[i] = vi, si
+    return vs, ss
+
+
+@pytest.mark.parametrize("model", [FVDM_TRUE, OU_TRUE, DriverModel(v0=22.0, beta=0.4, s_c=8.0, alpha=2.0,
+                                                                   sigma0=0.3)], ids=["fvdm", "ou_fvdm", "paper"])
+def test_predictive_moments_match_a_monte_carlo_of_the_same_model(model: DriverModel) -> None:
+    rng = np.random.default_rng(11)
+    states = [(10.0, _equilibrium_gap(model, 10.0) + 3.0, 0.4, 11.0), (15.0, _equilibrium_gap(model, 15.0) - 4.0,
+                                                                        -0.5, 14.0)]
+    st = fam.Starts(*(np.array([x[i] for x in states]) for i in range(4)), np.zeros((10, 2)), np.zeros((10, 2)),
+                    np.zeros(2, dtype=int), 2)
+    vals = {n: np.array([getattr(model, n)]) for n in fam.PARAMS[model.model]}
+    mo = fam.predict(model.model, vals, st, 10, DT)
+    n = 4000
+    for j, (v, s, a, v_hv) in enumerate(states):
+        for k in (5, 10):
+            vs, ss = _monte_carlo(model, v, s, a, v_hv, n, k, rng)
+            sd_v, sd_s = vs.std(ddof=1), ss.std(ddof=1)
+            assert mo.mv[k - 1, 0, j] == pytest.approx(vs.mean(), abs=4 * sd_v / math.sqrt(n) + 2e-3)
+            assert mo.ms[k - 1, 0, j] == pytest.approx(ss.mean(), abs=4 * sd_s / math.sqrt(n) + 2e-3)
+            # the standard deviation of a sample sd is about sd / sqrt(2 n): 4 of them is 4.5 %
+            assert math.sqrt(mo.pvv[k - 1, 0, j]) == pytest.approx(sd_v, rel=0.05)
+            assert math.sqrt(mo.pss[k - 1, 0, j]) == pytest.approx(sd_s, rel=0.05)
+            corr = np.corrcoef(vs, ss)[0, 1]
+            assert mo.pvs[k - 1, 0, j] / math.sqrt(mo.pvv[k - 1, 0, j] * mo.pss[k - 1, 0, j]) == pytest.approx(
+                corr, abs=0.05)
+
+
+def test_constant_acceleration_floor_matches_its_closed_form() -> None:
+    """Mean a' = a, the acceleration a random walk with step sd sigma sqrt(v dt): v_k and s_k are linear in the
+    steps e_0..e_{k-1}, with coefficients dt (k - i) and -dt^2 (k - 1 - i)(k - i) / 2."""
+    rng = np.random.default_rng(5)
+    n, sigma = 300, 0.2
+    v, a = rng.uniform(3.0, 20.0, n), rng.uniform(-1.0, 1.0, n)
+    s, v_hv = rng.uniform(5.0, 40.0, n), v + rng.uniform(-2.0, 2.0, n)
+    V, S = np.empty((10, n)), np.empty((10, n))
+    mv, ms, sv, ss = (np.empty((10, n)) for _ in range(4))
+    for k in range(1, 11):
+        i = np.arange(k)
+        v_bar = v[None, :] + DT * a[None, :] * i[:, None]  # mean speed before step i (positive here)
+        var_e = sigma**2 * DT * v_bar
+        mv[k - 1] = v + k * DT * a
+        ms[k - 1] = s + DT * (k * (v_hv - v) - DT * a * k * (k - 1) / 2)
+        sv[k - 1] = np.sqrt(np.sum((DT * (k - i))[:, None] ** 2 * var_e, axis=0))
+        ss[k - 1] = np.sqrt(np.sum((DT**2 * (k - 1 - i) * (k - i) / 2)[:, None] ** 2 * var_e, axis=0))
+        V[k - 1] = mv[k - 1] + rng.normal(0.0, 0.3, n)
+        S[k - 1] = ms[k - 1] + rng.normal(0.0, 0.2, n)
+    st = fam.Starts(v, s, a, v_hv, V, S, np.zeros(n, dtype=int), n)
+    mo = fam.predict(fam.FLOOR, {"sigma0": np.array([sigma])}, st, 10, DT)
+    assert np.allclose(mo.mv[:, 0], mv) and np.allclose(mo.ms[:, 0], ms)
+    assert np.allclose(np.sqrt(mo.pvv[:, 0]), sv) and np.allclose(np.sqrt(mo.pss[:, 0]), ss)
+    obs_v, obs_s = 0.02, 0.02
+    sc = fam.scores(mo, st, obs_v, obs_s)
+    tv, ts = np.sqrt(sv**2 + obs_v**2), np.sqrt(ss**2 + obs_s**2)
+    for k in (5, 10):
+        j = k - 1
+        assert fam.at_step(sc, "rmse_gap", k) == pytest.approx(math.sqrt(np.mean((S[j] - ms[j]) ** 2)))
+        assert fam.at_step(sc, "rmse_speed", k) == pytest.approx(math.sqrt(np.mean((V[j] - mv[j]) ** 2)))
+        assert fam.at_step(sc, "cov90_gap", k) == pytest.approx(np.mean(np.abs(S[j] - ms[j]) <= 1.6448536 * ts[j]))
+        assert fam.at_step(sc, "cov50_speed", k) == pytest.approx(np.mean(np.abs(V[j] - mv[j]) <= 0.6744898 * tv[j]))
+        assert fam.at_step(sc, "nll_gap", k) == pytest.approx(-np.mean(norm_logpdf(S[j], ms[j], ts[j])))
+
+
+def norm_logpdf(x: np.ndarray, mu: np.ndarray, sd: np.ndarray) -> np.ndarray:
+    from scipy.stats import norm
+
+    return norm.logpdf(x, mu, sd)
+
+
+def test_causal_acceleration_uses_no_future_sample() -> None:
+    v = np.cumsum(np.random.default_rng(1).normal(size=200))
+    a = fam.causal_acceleration(v, DT, 0.5)
+    w = v.copy()
+    w[120:] += 50.0  # change the future of sample 119
+    assert fam.causal_acceleration(w, DT, 0.5)[119] == a[119]
+    ramp = 2.0 + 1.5 * np.arange(50) * DT
+    assert np.allclose(fam.causal_acceleration(ramp, DT, 0.5)[5:], 1.5)
+    assert np.isnan(a[:5]).all()
+
+
+def test_family_cli_writes_params_with_provenance_and_scores(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                                             ) -> None:
+    pairs = _family_pairs(OU_TRUE, 9)[::2]
+    path = write_csv(tmp_path / "ou.csv", [{"pair_id": np.full(p.n, p.pair_id), "t": p.t, "v_leader": p.v_leader,
+                                            "a_leader": p.a_leader, "v_follower": p.v_follower,
+                                            "a_follower": p.a_follower, "gap": p.gap} for p in pairs])
+    out = tmp_path / "ou.json"
+    rc = main(["calibrate", "--data", str(path), "--model", "ou_fvdm", "--folds", "2", "--out", str(out),
+               "--no-progress", "--plot", str(tmp_path), "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    stored = json.loads(out.read_text())
+    assert stored == json.loads(captured.out)
+    assert stored["driver"]["model"] == "ou_fvdm" and stored["driver"]["branching"] == "gauss_hermite"
+    assert set(stored["scores"]["cross_validated"]) == {"ou_fvdm", "const_accel"}
+    assert {"command", "data", "pairs", "code_version", "date"} <= set(stored["provenance"])
+    # the model that made the data beats holding the acceleration, out of sample
+    cv = stored["scores"]["cross_validated"]
+    assert cv["ou_fvdm"]["nll_joint@1s"] < cv["const_accel"]["nll_joint@1s"]
+    assert cv["ou_fvdm"]["rmse_speed@1s"] < cv["const_accel"]["rmse_speed@1s"]
+    assert 0.85 <= cv["ou_fvdm"]["cov90_speed@1s"] <= 0.95
+    config = load_driver_params(out)
+    assert config.driver.model == "ou_fvdm" and config.driver.tau_r == pytest.approx(stored["driver"]["tau_r"])
+    assert (tmp_path / "family.png").stat().st_size > 20_000
+
+
+def test_family_cli_rejects_an_unknown_model(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                             synthetic_csv: Path) -> None:
+    line = _cli_error(capsys, ["--data", str(synthetic_csv), "--model", "nope", "--out", str(tmp_path / "p.json")])
+    assert "--model" in line and "ou_fvdm" in line and "nope" in line
+    line = _cli_error(capsys, ["--data", str(synthetic_csv), "--model", "fvdm", "--stride", "0",
+                               "--out", str(tmp_path / "p.json")])
+    assert "--stride" in line
+
+
+def test_shipped_calibrated_params_load_and_carry_their_provenance() -> None:
+    config = load_driver_params("calibrated")
+    d = config.driver
+    assert d.model in MODELS and d.branching == "gauss_hermite"
+    stored = json.loads(CALIBRATED_PARAMS.read_text())
+    assert stored["driver"]["sigma0"] == d.sigma0
+    prov = stored["provenance"]
+    assert {"command", "data", "pairs", "code_version", "date"} <= set(prov)
+    assert "--model all" in prov["command"]
+    assert len(prov["pairs"]) == 126
+    assert stored["scores"]["chosen"] == d.model
+    assert {"const_accel", d.model} <= set(stored["scores"]["cross_validated"])
+
+
+@pytest.mark.skipif(not (SHARED / "ngsim_i80_precise_pairs.csv").exists(), reason="../shared/data absent")
+def test_real_starts_are_the_recorded_follower_behind_the_recorded_leader() -> None:
+    pairs = load_pairs([SHARED / "ngsim_i80_precise_pairs.csv"], [46, 47])
+    st = fam.prediction_starts(pairs, 10, 10, 1.0, 0.5)
+    p = pairs[0]
+    i = int(np.flatnonzero(np.isclose(p.v_follower, st.v[0]) & np.isclose(p.gap, st.s[0]))[0])
+    assert st.v_hv[0] == p.v_leader[i] and np.allclose(st.V[:, 0], p.v_follower[i + 1:i + 11])
+    assert np.allclose(st.S[:, 0], p.gap[i + 1:i + 11])
+    assert (st.v >= 1.0).all() and np.isfinite(st.a).all()
+
+
+def test_choice_prefers_the_model_that_beats_the_floor_on_more_criteria() -> None:
+    def cv(rmse_gap: float, nll: float, cov: float) -> dict[str, Any]:
+        per_k = {key: [0.5] * 10 for key in ("rmse_speed", "nll_gap", "cov50_speed", "cov50_gap")}
+        per_k.update(rmse_gap=[rmse_gap] * 10, nll_joint=[nll] * 10, cov90_speed=[cov] * 10, cov90_gap=[cov] * 10)
+        return {"per_k": per_k}
+
+    # "wide" is closest to 0.90 coverage but beats the floor on nothing; "ou" beats it on NLL only
+    chosen, verdicts = fam.choose_model({"wide": cv(0.70, 2.4, 0.92), "ou_fvdm": cv(0.24, 1.2, 0.75),
+                                         "const_accel": cv(0.23, 1.4, 0.8)})
+    assert chosen == "ou_fvdm"
+    assert verdicts["ou_fvdm"]["beats_floor_nll_1s"] and not verdicts["ou_fvdm"]["beats_floor_gap_rmse_1s"]
+    assert verdicts["wide"]["cov90_in_0.85_0.95"] and not verdicts["ou_fvdm"]["cov90_in_0.85_0.95"]
+    assert fam.choose_model({"a": cv(0.2, 1.0, 0.9), "b": cv(0.2, 0.9, 0.9), "const_accel": cv(0.3, 1.4, 0.8)})[0] \
+        == "b"

@@ -60,6 +60,14 @@ def add_parser(subparsers: Any) -> None:
                         "0.01; 0 = replay error only)")
     p.add_argument("--maxiter", type=int, default=150, help="DE generations at most (default 150)")
     p.add_argument("--popsize", type=int, default=15, help="DE population per parameter (default 15)")
+    p.add_argument("--model", default=None, metavar="NAME",
+                   help="fit a leader model of the family on its multi-step predictive distribution instead: "
+                        "paper, fvdm, ou_fvdm, or all (each scored against constant-acceleration extrapolation "
+                        "by K-fold cross-validation over pairs, --folds default 5)")
+    p.add_argument("--horizon", type=int, default=10, metavar="STEPS",
+                   help="--model: prediction horizon in steps (default 10 = 1 s, the tree's)")
+    p.add_argument("--stride", type=int, default=10, metavar="SAMPLES",
+                   help="--model: samples between prediction starts (default 10)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     add_json(p)
     p.set_defaults(func=run)
@@ -80,6 +88,109 @@ def _summary_lines(out: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _family_lines(out: dict[str, Any]) -> list[str]:
+    from hil_sim.calib_family import summary_rows
+
+    cv = out["family"]["cross_validation"]
+    models = list(cv)
+    rows = {m: summary_rows(cv[m]) for m in models}
+    lines = [f"leader models, {out['provenance']['folds']}-fold cross-validation over "
+             f"{len(out['provenance']['pairs'])} pairs ({out['family']['starts']['used']} starts)"]
+    lines.append(f"  {'':18s}" + "".join(f"{m:>12s}" for m in models))
+    for key in rows[models[0]]:
+        lines.append(f"  {key:18s}" + "".join(f"{rows[m][key]:12.4g}" for m in models))
+    lines.append(f"chosen: {out['driver']['model']}  " + ", ".join(
+        f"{k} {v:.4g}" for k, v in out["driver"].items() if isinstance(v, float)))
+    for m, v in out["scores"]["verdicts"].items():
+        lines.append(f"  {m}: " + ", ".join(f"{k}={val}" for k, val in v.items()))
+    lines.append(f"runtime {out['family']['runtime_s']} s")
+    return lines
+
+
+def _git_version() -> dict[str, Any]:
+    import subprocess
+
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                                check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "hil_sim", "sdhl_runtime/driver_model.py",
+                                "sdhl_runtime/config.py"], cwd=root, capture_output=True, text=True,
+                               check=True).stdout.split("\n")
+    except (OSError, subprocess.CalledProcessError) as exc:
+        return {"commit": None, "why_none": str(exc).splitlines()[0] if str(exc) else type(exc).__name__}
+    return {"commit": commit, "uncommitted_model_code": [d[3:] for d in dirty if d.strip()]}
+
+
+def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) -> int:
+    import datetime
+    import sys
+
+    from hil_sim.calib_data import load_pairs, parse_pair_ids
+    from hil_sim.calib_family import FAMILY, FLOOR, FamilySettings, choose_model, compare_family, driver_of
+
+    if args.model == "all":
+        models = FAMILY
+    elif args.model in FAMILY[:-1]:
+        models = (args.model, FLOOR)
+    else:
+        raise ConfigError("--model", f"must be one of {', '.join(FAMILY[:-1])} or all, got {args.model!r}")
+    settings = FamilySettings(models=models, folds=args.folds or 5, seed=args.seed, horizon=args.horizon,
+                              stride=args.stride, v_min=args.v_min, progress=not args.no_progress)
+    ids = parse_pair_ids(args.pairs) if args.pairs is not None else None
+    pairs = load_pairs(args.data, ids)
+    result = compare_family(pairs, settings)
+    chosen, verdicts = choose_model(result.cv) if args.model == "all" else \
+        (args.model, choose_model(result.cv)[1])
+    # The shipped parameters branch on the predictive distribution itself (issue 11 item 3): at a calibrated
+    # noise level the paper's fixed intervals would put almost all mass in one or two of them.
+    driver = driver_of(chosen, result.fits[chosen]["params"])
+    driver_json = {f: getattr(driver, f) for f in ("model", "v0", "beta", "s_c", "alpha", "lam", "tau_r", "sigma0",
+                                                   "intervals")}
+    driver_json.update(branching="gauss_hermite", branches=3)
+    from hil_sim.calib_family import summary_rows
+
+    family = result.to_json()
+    counts: dict[str, int] = {}
+    for p in pairs:
+        counts[Path(p.source).name] = counts.get(Path(p.source).name, 0) + 1
+    summary = {
+        "driver": driver_json,
+        "provenance": {
+            "command": "sdhl calibrate " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["calibrate"] else
+                                                    sys.argv[1:]),
+            "data": [str(x) for x in args.data], "sources": counts, "pairs": [p.pair_id for p in pairs],
+            "folds": settings.folds, "seed": settings.seed,
+            "code_version": _git_version(),
+            "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "objective": "mean over starts and k = 1..K of the bivariate Gaussian NLL of the recorded (v_k, s_k) "
+                         "under the model's moment-propagated predictive distribution (HV at constant speed), "
+                         f"measurement-noise floor {settings.obs_sd_v} m/s, {settings.obs_sd_s} m",
+        },
+        "scores": {"chosen": chosen, "criterion": "beats const_accel on more of cross-validated 1 s gap RMSE and "
+                                                  "1 s joint NLL; then the lower 1 s joint NLL; then 90 % coverage "
+                                                  "closest to 0.90",
+                   "cross_validated": {m: summary_rows(c) for m, c in result.cv.items()},
+                   "by_source": {m: {s: summary_rows(c2) for s, c2 in c["by_source"].items()}
+                                 for m, c in result.cv.items()},
+                   "verdicts": verdicts},
+        "family": family,
+    }
+    if plot_dir is not None:
+        from hil_sim.calib_plots import write_family_plot
+
+        summary["provenance"]["plots"] = [str(write_family_plot(result, plot_dir))]
+    out_path = out_dir / args.out.name
+    out_path.write_text(dumps(summary) + "\n")
+    load_driver_params(out_path)  # the file must be what --driver-params accepts; fail here, not downstream
+    if args.json:
+        print_json(summary)
+    else:
+        print("\n".join(_family_lines(summary)))
+        print(f"wrote {out_path}")
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     # Imported here so that `sdhl solve` and friends never pay for scipy.optimize / matplotlib.
     from hil_sim.calib_data import load_pairs, parse_pair_ids
@@ -87,6 +198,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
+    if args.model is not None:
+        out_dir = writable_dir(args.out.parent if str(args.out.parent) else Path("."), "--out")
+        plot_dir = writable_dir(args.plot, "--plot") if args.plot is not None else None
+        return _run_family(args, out_dir, plot_dir)
     ids = parse_pair_ids(args.pairs) if args.pairs is not None else None
     settings = CalibrationSettings(
         method=args.method, holdout=args.holdout, seed=args.seed, bootstrap=args.bootstrap,
