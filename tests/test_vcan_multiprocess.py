@@ -31,7 +31,11 @@ from sdhl_runtime.config import SdhlConfig
 ROOT = Path(__file__).resolve().parents[1]
 DURATION = 30.0
 KILL_AT = 6.0  # s of plant time: follower 2's node is killed there and restarted at once
-TOLERANCE = 0.05  # share of periods a live controller may miss under emulation (about 1 % on a quiet host)
+# Share of periods a live controller may miss. Under QEMU's software emulation (about 30x slower than the host) three
+# Python processes share two emulated CPUs: 1-4 % were missed at a host load of 2-5, 35 % once at load 7 (other
+# test runs on the same 2 cores). CI runs alone; 20 % still fails a node that stops stepping, which is what is
+# checked. On real hardware the figure is about 1 % (docs/deployment.md).
+TOLERANCE = 0.20
 
 
 def _start(args: list[str], out: Path) -> subprocess.Popen[bytes]:
