@@ -77,7 +77,7 @@ class FamilySettings:
     folds: int = 5
     seed: int = 0
     horizon: int = HORIZON
-    stride: int = 20  # samples between prediction starts (2 s; keeps `--model all` within ~6 min on 2 cores)
+    stride: int = 10  # samples between prediction starts (1 s; `--model all` takes ~4 min on 2 idle cores)
     v_min: float = 1.0  # m/s: starts below are left out (the model's spread vanishes at standstill)
     accel_window_s: float = 0.5  # causal estimate of the measured acceleration at a start
     # Measurement-noise floors of the predictive distribution of the *recorded* values, of the order of GNSS
