@@ -50,7 +50,9 @@ from .evaluate import Cell
 from .profiles import CRUISE_SPEED, PiecewiseAccelProfile
 from .vehicles import ovm_equilibrium_gap
 
-HARD_VERSION = 1  # bump when a scenario's definition changes (it is in every run's fingerprint)
+# bump when a scenario's definition changes (it is in every run's fingerprint); 2: the node's layer assumes an
+# identified lag, the warm-up scenario
+HARD_VERSION = 2
 STANDSTILL_SPEED = 0.05  # m/s: a follower slower than this counts as standing
 
 
@@ -72,6 +74,7 @@ class HardScenario:
     loss: float = 0.0  # s of lost leader frames
     plant_tau_a: float | None = None
     after: float = 15.0  # s simulated after the manoeuvre starts braking
+    warmup: bool = False  # HV and leader slow by 2 m/s and back during the settle: the actuator is seen working
 
 
 def _scenarios() -> tuple[HardScenario, ...]:
@@ -95,6 +98,9 @@ def _scenarios() -> tuple[HardScenario, ...]:
                             accel=-6.0, range=5.0, plant_tau_a=0.8))
     out.append(HardScenario("lag08_hv_stop_v17_a8", "actuator lag 0.8 s (model 0.4 s), HV stop −8 m/s² from 17 m/s",
                             "hv_stop", speed=17.0, accel=-8.0, reaction=0.6, jitter=0.4, plant_tau_a=0.8))
+    out.append(HardScenario("lag08_seen_hv_stop_v17_a8", "actuator lag 0.8 s (model 0.4 s) seen in a ±1 m/s² "
+                            "slow-down before the HV stop −8 m/s² from 17 m/s", "hv_stop", speed=17.0, accel=-8.0,
+                            reaction=0.6, jitter=0.4, plant_tau_a=0.8, warmup=True))
     return tuple(out)
 
 
@@ -105,11 +111,22 @@ BY_NAME: dict[str, HardScenario] = {s.name: s for s in SCENARIOS}
 # -- profiles ----------------------------------------------------------------------------------------------------
 
 
+WARMUP = ((2.0, -1.0), (4.0, 1.0), (6.0, 0.0))  # (from t, accel): slow by 2 m/s and back, done by t = 6 s
+
+
 def _brake_profile(v: float, accel: float, start: float, duration: float, range_: float | None = None,
-                   name: str = "hard") -> PiecewiseAccelProfile:
-    """Cruise at ``v`` until ``start``, brake at ``accel`` by ``range_`` (None: to a stop), then hold."""
+                   name: str = "hard", warmup: bool = False) -> PiecewiseAccelProfile:
+    """Cruise at ``v`` until ``start``, brake at ``accel`` by ``range_`` (None: to a stop), then hold. With
+    ``warmup``, first slow by 2 m/s at -1 m/s^2 and speed back up (:data:`WARMUP`, before ``start``)."""
     dv = v if range_ is None else min(range_, v)
-    return PiecewiseAccelProfile(v, [0.0, start, start + dv / -accel], [0.0, accel, 0.0], duration, name=name)
+    times, accels = [0.0], [0.0]
+    if warmup:
+        if start <= WARMUP[-1][0]:
+            raise ValueError(f"a warm-up needs the brake after t = {WARMUP[-1][0]} s, got {start}")
+        times += [t for t, _ in WARMUP]
+        accels += [a for _, a in WARMUP]
+    return PiecewiseAccelProfile(v, times + [start, start + dv / -accel], accels + [accel, 0.0], duration,
+                                 name=name)
 
 
 def _stop_and_go_profile(v: float, start: float, delay: float, duration: float) -> PiecewiseAccelProfile:
@@ -243,7 +260,7 @@ class HardCell(Cell):
             return _stop_and_go_profile(s.speed, settle, 0.0, duration)
         if s.kind == "cutin":
             return PiecewiseAccelProfile(s.speed, [0.0], [0.0], duration, name=s.name)
-        return _brake_profile(s.speed, s.accel, settle, duration, s.range, name=s.name)
+        return _brake_profile(s.speed, s.accel, settle, duration, s.range, name=s.name, warmup=s.warmup)
 
     def sil_extras(self, seed: int, settle: float, duration: float, config: Any) -> dict[str, Any]:
         """The SilOptions beyond the common ones: the layer, the leader, faults, the cut-in car, the plant lag."""
@@ -263,7 +280,8 @@ class HardCell(Cell):
                 gap0 = s.speed * (s.reaction + s.jitter) + 6.0
             else:
                 a_lead = s.accel if s.leader_accel is None else s.leader_accel
-                leader = _brake_profile(s.speed, a_lead, settle + reaction, duration, s.range, name="leader")
+                leader = _brake_profile(s.speed, a_lead, settle + reaction, duration, s.range, name="leader",
+                                        warmup=s.warmup)
                 if s.kind == "late_brake":
                     gap0 = ovm_equilibrium_gap(config.driver, s.speed)
                 else:
@@ -301,6 +319,9 @@ class HardCell(Cell):
             final.append(float(traj.gap[-1, i]) if standing else None)
         metrics["final_standstill_gap"] = final
         metrics["min_standstill_gap"] = _min_standstill_gap(traj)
+        # the largest actuator lag each node's layer assumed (the model's unless the monitor identified a slower one)
+        metrics["safety_assumed_lag"] = [None if n.safety is None else float(n.stats.safety_assumed_lag)
+                                         for n in sil.nodes]
 
 
 def _min_standstill_gap(traj: Any) -> list[float | None]:

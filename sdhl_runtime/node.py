@@ -84,7 +84,7 @@ from .config import SdhlConfig
 from .errors import ConfigError, FrameError
 from .fallback import AccLaw, Applied, ControlledStop, FallbackShaper, JerkLimit, LeadAccelEstimate
 from .plausibility import ActuatorMonitor, PlausibilityLimits, PlausibilityMonitor, Sample, Track
-from .safety import Reason, SafetyDecision, SafetyLayer, SafetyParams
+from .safety import LagTracker, Reason, SafetyDecision, SafetyLayer, SafetyParams
 from .solver import DEFAULT_BUILD_DIR, Controller, StepResult
 from .state import ControllerInput
 
@@ -143,6 +143,7 @@ class NodeStats:
     safety_uncertified: int = 0  # steps whose command the layer could not certify (reason unsafe / invalid input)
     safety_skipped: int = 0  # steps with the layer on but no usable ego sensors to check with
     safety_min_slack: float = math.inf  # m: smallest certified slack (worst-case gap minus d0) of an applied command
+    safety_assumed_lag: float = math.nan  # s: the largest actuator lag the layer assumed (model's unless identified)
 
 
 class ControllerNode:
@@ -234,6 +235,10 @@ class ControllerNode:
                                                 vehicle.vehicle_length, vehicle.a_min, vehicle.a_max,
                                                 plan_a_min=min(self.a_emergency, vehicle.a_min))
         self.actuator_monitor = ActuatorMonitor(vehicle.tau_a, vehicle.dt)
+        # the lag the layer assumes: the model's until the monitor identifies a slower actuator (never lowered)
+        self.lag_tracker = LagTracker(self.safety.params) if self.safety is not None else None
+        if self.safety is not None:
+            self.stats.safety_assumed_lag = self.safety.tau_a
         self._last_counter: dict[int, int] = {}
         self._last_tick_ns: int | None = None
         self._monitored: Sample | None = None
@@ -561,6 +566,12 @@ class ControllerNode:
         new: EgoSensors = cur.message  # type: ignore[assignment]
         if self.actuator_monitor.update(old.accel, new.accel, self.last_command, min(old.speed, new.speed)):
             self.stats.actuator_alarms += 1
+        if self.safety is not None and self.lag_tracker is not None:
+            # a plant slower than the model, once identified, is what the layer certifies against (docs/safety.md);
+            # an actuator that does not respond at all (rho >= 1: no finite lag) is the monitor's alarm, not a lag
+            tau = self.safety.assume_lag(self.lag_tracker.update(self.actuator_monitor.tau_estimate))
+            if tau > self.stats.safety_assumed_lag:
+                self.stats.safety_assumed_lag = tau
 
     @property
     def rejected(self) -> dict[str, int]:

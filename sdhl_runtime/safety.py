@@ -114,6 +114,11 @@ class SafetyParams:
     recovery_rate: float = 0.1  # -, the same while h < 0 (inside the margin): h recovers by this share per step
     u_tol: float = 1e-3  # m/s^2: resolution of the largest certified command
     gap_tol: float = 1e-6  # m: an intervention aims this far above d0, so rounding cannot undo the next step's check
+    # Identified lag (docs/safety.md, "A plant slower than the model"): the node raises the lag the layer assumes
+    # to what the actuator monitor identifies, never below tau_a and never above tau_max.
+    tau_max: float = 1.5  # s: the largest lag the layer accepts from an identification (a slower one: capped, said)
+    lag_hysteresis: float = 0.05  # s: an identified lag counts only this far above the assumed one
+    lag_persistence: int = 1  # consecutive excited estimates above assumed + hysteresis before the lag is raised
 
     def __post_init__(self) -> None:
         positive_number("safety.b_max", self.b_max)
@@ -124,6 +129,12 @@ class SafetyParams:
         non_negative_number("safety.margin", self.margin)
         positive_number("safety.u_tol", self.u_tol)
         non_negative_number("safety.gap_tol", self.gap_tol)
+        if positive_number("safety.tau_max", self.tau_max) < self.tau_a:
+            raise ConfigError("safety.tau_max", f"must be >= tau_a = {self.tau_a}, got {self.tau_max}")
+        non_negative_number("safety.lag_hysteresis", self.lag_hysteresis)
+        if isinstance(self.lag_persistence, bool) or not isinstance(self.lag_persistence, int) \
+                or self.lag_persistence < 1:
+            raise ConfigError("safety.lag_persistence", f"must be an integer >= 1, got {self.lag_persistence!r}")
         a_e = finite_number("safety.a_emergency", self.a_emergency)
         a_min = finite_number("safety.a_min", self.a_min)
         a_max = finite_number("safety.a_max", self.a_max)
@@ -144,6 +155,44 @@ class SafetyParams:
         values: dict[str, float] = {"dt": v.dt, "tau_a": v.tau_a, "a_min": v.a_min, "a_max": v.a_max}
         values.update(overrides)
         return cls(**values)
+
+
+class LagTracker:
+    """The actuator lag the safety layer can defend, from the actuator monitor's estimates (docs/safety.md).
+
+    Starts at the model's ``tau_a``. An estimate counts only when the monitor has enough excitation (it returns
+    one). The assumed lag is raised when ``lag_persistence`` consecutive estimates exceed it by more than
+    ``lag_hysteresis``, to the smallest of those estimates plus the hysteresis, capped at ``tau_max``
+    (``capped`` says it was). It is never lowered during a run: a plant that was slow once (a worn or cold
+    actuator, a trailer) is assumed slow until the node restarts, and a lag that is not observed is not assumed.
+    """
+
+    __slots__ = ("params", "tau", "capped", "raises", "_above")
+
+    def __init__(self, params: SafetyParams) -> None:
+        self.params = params
+        self.tau = params.tau_a
+        self.capped = False
+        self.raises = 0
+        self._above: list[float] = []
+
+    def update(self, estimate: float | None) -> float:
+        """Feed one estimate (``None``: no excitation, ignored; ``inf``: slower than any finite lag, capped); returns
+        the lag to assume."""
+        p = self.params
+        if estimate is None or estimate != estimate:
+            return self.tau
+        if estimate <= self.tau + p.lag_hysteresis:
+            self._above.clear()
+            return self.tau
+        self._above.append(estimate)
+        if len(self._above) >= p.lag_persistence:
+            target = min(self._above) + p.lag_hysteresis
+            self._above.clear()
+            self.capped = self.capped or target > p.tau_max
+            self.tau = min(target, p.tau_max)
+            self.raises += 1
+        return self.tau
 
 
 # -- the follower's closed-form response ----------------------------------------------------------------------
@@ -311,6 +360,24 @@ class SafetyLayer:
         self._dead = p.latency
         self._b_max = p.b_max
         self._c_resp = max(p.a_emergency, -p.b_max)
+
+    @property
+    def tau_a(self) -> float:
+        """The actuator lag the layer assumes now: ``params.tau_a`` unless :meth:`assume_lag` raised it."""
+        return self._tau
+
+    def assume_lag(self, tau: float) -> float:
+        """Assume the actuator lag ``tau`` from now on, clamped to ``[params.tau_a, params.tau_max]``; returns the lag
+        assumed. A non-number leaves it unchanged. Only a lag at least the model's is accepted: a faster actuator
+        than the model is covered by the model's (the travel grows with the lag while braking)."""
+        try:
+            t = float(tau)
+        except (TypeError, ValueError):
+            return self._tau
+        if _isfinite(t):
+            p = self.params
+            self._tau = min(max(t, p.tau_a), p.tau_max)
+        return self._tau
 
     # -- the certified slack ----------------------------------------------------------------------------------
 

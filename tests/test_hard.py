@@ -135,3 +135,32 @@ def test_unknown_hard_cell_exits_2(tmp_path: Path, build_dir: Path) -> None:
     proc = run_cli("--grid", "hard", "--cells", "hard_nope_on", "--out", str(tmp_path / "x"), "--build-dir",
                    str(build_dir), "--no-progress")
     assert proc.returncode == 2 and "--cells" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_warm_up_scenario_slows_and_recovers_before_the_stop() -> None:
+    """The lag-0.8 stop with the actuator seen working first: HV and leader slow by 2 m/s at -1 m/s^2 and back
+    during the settle (the actuator monitor's excitation), then the same -8 m/s^2 stop as without it."""
+    cfg, settle = SdhlConfig(), 10.0
+    seen = next(c for c in hard_cells(["lag08_seen_hv_stop_v17_a8"]) if c.safety)
+    plain = next(c for c in hard_cells(["lag08_hv_stop_v17_a8"]) if c.safety)
+    duration = seen.natural_duration(settle)
+    hv, hv_plain = seen.profile(duration, settle), plain.profile(duration, settle)
+    assert hv.speed(4.0) == pytest.approx(15.0) and hv.speed(6.0) == pytest.approx(17.0)
+    assert hv_plain.speed(4.0) == 17.0
+    for t in (settle, settle + 1.0, duration):
+        assert hv.speed(t) == pytest.approx(hv_plain.speed(t))
+    extra = seen.sil_extras(1, settle, duration, cfg)
+    assert extra["plant_tau_a"] == 0.8
+
+    class _World:
+        leader = None
+
+    w = _World()
+    extra["world_hook"](w)
+    speeds = []
+    for _ in range(round(duration / cfg.vehicle.dt)):
+        w.leader.step(0.0)
+        speeds.append(w.leader.speed)
+    assert min(speeds[:60]) == pytest.approx(15.0, abs=0.11) and speeds[75] == pytest.approx(17.0)
+    assert speeds[-1] == 0.0
+    assert seen.fingerprint_data() != plain.fingerprint_data()

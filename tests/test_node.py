@@ -464,3 +464,46 @@ def test_safety_layer_skips_without_fresh_ego_sensors_and_counts_it(build_dir):
 def test_safety_parameter_is_checked(build_dir):
     with pytest.raises(ConfigError, match="safety"):
         ControllerNode(follower_index=1, build_dir=build_dir, safety="on")  # type: ignore[arg-type]
+
+
+def _lagged_plant_run(build_dir, tau_plant: float, steps: int = 40) -> ControllerNode:
+    """Follower 1 closing on a steady leader at 4 m/s: the node's commands drive a first-order plant with lag
+    ``tau_plant``, whose measured acceleration the node receives (the actuator monitor's data)."""
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    p = Platoon(1)
+    e = p.enc
+    v, a, gap, u = p.v + 4.0, 0.0, 15.0, 0.0  # closing at 4 m/s: the node brakes
+    rho = math.exp(-0.1 / tau_plant)
+    for n in range(steps):
+        feed(node, p.leader() + [e.encode(EgoSensors(1, round(v, 2), round(a, 2), round(gap, 2))),
+                                 e.encode(EgoRangeRate(1, round(p.v - v, 2))),
+                                 e.encode(VehiclePosition(1, 1000.0 - 19.5))], n * PERIOD)
+        u = outputs(node.tick(n * PERIOD))[AccelCommand].accel
+        a_next = u + (a - u) * rho  # exact for the held command
+        v_next = v + 0.1 * u + (a - u) * tau_plant * (1.0 - rho)
+        gap += 0.1 * (p.v - 0.5 * (v + v_next))
+        v, a = v_next, a_next
+    return node
+
+
+def test_a_slower_actuator_once_identified_is_what_the_layer_assumes(build_dir):
+    slow = _lagged_plant_run(build_dir, 0.8)
+    assert slow.actuator_monitor.tau_estimate == pytest.approx(0.8, abs=0.05)
+    hyst = slow.safety.params.lag_hysteresis
+    assert slow.safety.tau_a == pytest.approx(0.8 + hyst, abs=0.05)  # the estimate plus the hysteresis
+    assert slow.stats.safety_assumed_lag == slow.safety.tau_a
+    assert slow.lag_tracker.raises >= 1
+    # a plant as the model: the layer keeps the model's lag (the hysteresis absorbs the estimate's noise)
+    model = _lagged_plant_run(build_dir, 0.4)
+    assert model.actuator_monitor.tau_estimate == pytest.approx(0.4, abs=0.03)
+    assert model.safety.tau_a == 0.4 and model.lag_tracker.raises == 0
+
+
+def test_steady_following_identifies_nothing_and_keeps_the_model_lag(build_dir):
+    node = ControllerNode(follower_index=2, build_dir=build_dir)
+    p = Platoon(2)
+    for n in range(30):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    assert node.actuator_monitor.tau_estimate is None
+    assert node.safety.tau_a == 0.4 and node.stats.safety_interventions == 0

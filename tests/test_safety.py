@@ -623,3 +623,59 @@ def test_entry_point_prints_the_figures(capsys):
     v = float(re.search(r"not certified above ([0-9.]+) m/s", out).group(1))
     assert v == pytest.approx(LAYER.critical_speed(15.0), abs=0.01)
     assert main(["--json", "--gap", "20"]) == 0
+
+
+# -- the identified lag (a plant slower than the model) ---------------------------------------------------------
+
+
+def test_lag_tracker_raises_with_hysteresis_never_lowers_and_caps():
+    from sdhl_runtime.safety import LagTracker
+
+    params = SafetyParams(lag_persistence=2)
+    tr = LagTracker(params)
+    assert tr.update(None) == 0.4
+    assert tr.update(0.44) == 0.4  # inside the hysteresis band: noise
+    assert tr.update(0.6) == 0.4  # one estimate above is not enough
+    assert tr.update(0.44) == 0.4  # and the run of estimates above is broken
+    tr.update(0.82)
+    assert tr.update(0.80) == pytest.approx(0.85)  # the smaller of the two, plus the hysteresis
+    assert tr.update(0.41) == pytest.approx(0.85)  # never lowered
+    assert not tr.capped
+    tr.update(5.0)
+    assert tr.update(math.inf) == params.tau_max and tr.capped
+
+
+def test_assumed_lag_is_clamped_and_makes_the_certificate_stricter():
+    layer = SafetyLayer(SafetyParams())
+    slack_model = layer.slack(0.0, 20.0, 17.0, 0.0, 17.0, u_prev=0.0)
+    assert layer.assume_lag(0.1) == 0.4  # never below the model's
+    assert layer.assume_lag(float("nan")) == 0.4 and layer.assume_lag("x") == 0.4
+    assert layer.assume_lag(9.0) == layer.params.tau_max
+    assert layer.assume_lag(0.85) == 0.85
+    slack_slow = layer.slack(0.0, 20.0, 17.0, 0.0, 17.0, u_prev=0.0)
+    assert slack_slow < slack_model - 1.0  # about 17 m/s * 0.45 s less the transient's credit
+    assert layer.safe_gap(17.0) > SafetyLayer(SafetyParams()).safe_gap(17.0) + 4.0
+
+
+def test_assumed_lag_certificate_holds_on_the_slow_plant_and_the_model_lag_does_not():
+    """A layer built for 0.4 s that assumes an identified 0.8 s keeps >= d0 on a 0.8 s plant (every adversarial
+    sequence); the same layer without the raised lag undercuts d0 there (so the check can fail)."""
+    plant = SafetyParams(tau_a=0.8)
+    states = grid(gaps=[2.5, 6.0, 9.0, 13.0, 18.0, 25.0, 35.0], speeds=[0.0, 5.0, 12.0, 20.0, 28.0],
+                  pred_speeds=[0.0, 10.0, 20.0, 30.0], accels=[-3.0, 0.0, 2.0], pred_accels=[0.0])
+    raised = SafetyLayer(SafetyParams())
+    assert raised.assume_lag(0.8) == 0.8
+    dec = decide(raised, states, plant=plant)
+    assert 0.2 < dec["certified"].mean() < 0.95
+    for name, mg in worst_gaps(states, dec, plant.latency, plant=plant).items():
+        assert np.nanmin(mg) >= plant.d0 - TOL, name
+    dec = decide(SafetyLayer(SafetyParams()), states, plant=plant)
+    mg = worst_gaps(states, dec, plant.latency, names={"b_max at once"}, plant=plant)["b_max at once"]
+    assert np.nanmin(mg) < plant.d0 - 0.1
+
+
+@pytest.mark.parametrize("field,value", [("tau_max", 0.3), ("lag_hysteresis", -0.1), ("lag_persistence", 0),
+                                         ("lag_persistence", 1.5)])
+def test_lag_params_are_validated(field, value):
+    with pytest.raises(ConfigError, match=f"safety.{field}"):
+        SafetyParams(**{field: value})
