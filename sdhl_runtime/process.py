@@ -275,6 +275,7 @@ class NodeOptions:
     trigger: bool = True  # step on this follower's VehiclePosition frame (else at the deadline only)
     budget_ms: float = 10.0
     filters: bool = True  # kernel receive filter on the IDs the node uses
+    safety: bool = True  # the node's safety layer (--safety on|off)
 
     def __post_init__(self) -> None:
         if not 1 <= self.follower <= can_dbc.MAX_FOLLOWERS:
@@ -312,7 +313,7 @@ class NodeProcess:
         if node is None:
             period_ns = round(o.config.vehicle.dt * 1e9)
             controller = Controller(o.config, build_dir=o.build_dir)  # refuses a library that does not match
-            node = ControllerNode(o.follower, controller=controller,
+            node = ControllerNode(o.follower, controller=controller, safety=o.safety,
                                   timing=NodeTiming(period_ns=period_ns, budget_ns=round(o.budget_ms * 1e6)))
         self.node = node
         self.period_ns = node.timing.period_ns

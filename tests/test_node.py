@@ -507,3 +507,22 @@ def test_steady_following_identifies_nothing_and_keeps_the_model_lag(build_dir):
         node.tick(n * PERIOD)
     assert node.actuator_monitor.tau_estimate is None
     assert node.safety.tau_a == 0.4 and node.stats.safety_interventions == 0
+
+
+def test_sdhl_node_safety_switch_reaches_the_node(build_dir):
+    import argparse
+
+    from sdhl_runtime.cli import node as node_cli
+    from sdhl_runtime.process import NodeProcess
+
+    parser = argparse.ArgumentParser()
+    node_cli.add_parser(parser.add_subparsers())
+    for flag, on in (("on", True), ("off", False)):
+        args = parser.parse_args(["node", "--channel", "vcan0", "--follower", "1", "--safety", flag,
+                                  "--build-dir", str(build_dir)])
+        opts = node_cli._options(args)  # noqa: SLF001 - the CLI's options as the command builds them
+        assert opts.safety is on
+        proc = NodeProcess(opts, open_bus=lambda: None)
+        assert (proc.node.safety is not None) is on
+    with pytest.raises(SystemExit):
+        parser.parse_args(["node", "--channel", "vcan0", "--follower", "1", "--safety", "maybe"])

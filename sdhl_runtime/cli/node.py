@@ -32,6 +32,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="step at the deadline only (default: on this follower's VehiclePosition frame, at the "
                         "latest at the deadline)")
     p.add_argument("--stats", type=Path, default=None, metavar="FILE", help="also write the final stats as JSON")
+    p.add_argument("--safety", choices=("on", "off"), default="on",
+                   help="the safety layer between controller and actuator (default on; docs/safety.md)")
     p.add_argument("--check", action="store_true",
                    help="verify the solver library, the DBC and the interface, then exit (0 all good, 1 not)")
     add_build_dir(p)
@@ -47,7 +49,8 @@ def _options(args: argparse.Namespace) -> Any:
         raise ConfigError("--rt-priority", f"must be in 1..99, got {args.rt_priority}")
     return NodeOptions(channel=args.channel, follower=args.follower, interface=args.interface,
                        config=config_from_args(args), build_dir=args.build_dir, rt_priority=args.rt_priority,
-                       log=args.log, duration=args.duration, trigger=not args.no_trigger, budget_ms=args.budget_ms)
+                       log=args.log, duration=args.duration, trigger=not args.no_trigger, budget_ms=args.budget_ms,
+                       safety=args.safety == "on")
 
 
 def _check(args: argparse.Namespace) -> int:
