@@ -70,15 +70,15 @@ def default_data_dir() -> Path:
     return Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
 
-def data_files(paths: Sequence[Path] | None) -> list[Path]:
-    """CSV files from ``--data`` (files, or folders holding the shared data's pair files)."""
+def data_files(paths: Sequence[Path] | None, names: Sequence[str] = DATA_FILES) -> list[Path]:
+    """CSV files from ``--data`` (files, or folders holding the shared data's pair files ``names``)."""
     roots = list(paths) if paths else [default_data_dir()]
     files: list[Path] = []
     for p in roots:
         if p.is_dir():
-            found = [p / name for name in DATA_FILES if (p / name).exists()]
+            found = [p / name for name in names if (p / name).exists()]
             if not found:
-                raise ConfigError("--data", f"{p} holds none of {', '.join(DATA_FILES)}")
+                raise ConfigError("--data", f"{p} holds none of {', '.join(names)}")
             files += found
         elif p.is_file():
             files.append(p)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from ..config import load_driver_params
 from ..errors import ConfigError
@@ -180,15 +180,7 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
         from hil_sim.calib_plots import write_family_plot
 
         summary["provenance"]["plots"] = [str(write_family_plot(result, plot_dir))]
-    out_path = out_dir / args.out.name
-    out_path.write_text(dumps(summary) + "\n")
-    load_driver_params(out_path)  # the file must be what --driver-params accepts; fail here, not downstream
-    if args.json:
-        print_json(summary)
-    else:
-        print("\n".join(_family_lines(summary)))
-        print(f"wrote {out_path}")
-    return 0
+    return _write_params(args, out_dir, summary, _family_lines)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -217,12 +209,18 @@ def run(args: argparse.Namespace) -> int:
         from hil_sim.calib_plots import write_plots
 
         summary["fit"]["plots"] = [str(p) for p in write_plots(result, plot_dir)]
+    return _write_params(args, out_dir, summary, _summary_lines)
+
+
+def _write_params(args: argparse.Namespace, out_dir: Path, summary: dict[str, Any],
+                  lines: Callable[[dict[str, Any]], list[str]]) -> int:
+    """Write the params file, check it is what --driver-params accepts (fail here, not downstream), report."""
     out_path = out_dir / args.out.name
     out_path.write_text(dumps(summary) + "\n")
-    load_driver_params(out_path)  # the file must be what --driver-params accepts; fail here, not downstream
+    load_driver_params(out_path)
     if args.json:
         print_json(summary)
     else:
-        print("\n".join(_summary_lines(summary)))
+        print("\n".join(lines(summary)))
         print(f"wrote {out_path}")
     return 0

@@ -104,21 +104,9 @@ def _check_args(args: argparse.Namespace) -> None:
 def _human_files(paths: list[Path] | None) -> list[Path]:
     """``--data`` for the human grid: files as given; a folder gives its human-follower files (the ZalaZone
     followers drove on ACC)."""
-    from hil_sim.eval_replay import default_data_dir
+    from hil_sim.eval_replay import data_files
 
-    human = ("ngsim_i80_precise_pairs.csv", "openacc_astazero_human_pairs.csv")
-    files: list[Path] = []
-    for p in paths or [default_data_dir()]:
-        if p.is_dir():
-            found = [p / name for name in human if (p / name).exists()]
-            if not found:
-                raise ConfigError("--data", f"{p} holds none of {', '.join(human)}")
-            files += found
-        elif p.is_file():
-            files.append(p)
-        else:
-            raise ConfigError("--data", f"{p} does not exist")
-    return files
+    return data_files(paths, names=("ngsim_i80_precise_pairs.csv", "openacc_astazero_human_pairs.csv"))
 
 
 def _cells(args: argparse.Namespace) -> list[Any]:
