@@ -42,7 +42,7 @@ from sdhl_runtime.errors import ConfigError
 
 from .metrics import summarize
 from .profiles import PiecewiseAccelProfile
-from .sil import SilRun, _format_row, _write_json
+from .sil import SilRun, _write_json, write_new_rows
 from .world import TRAJECTORY_COLUMNS, World, follower_vehicle
 
 # Command-latency histogram bucket upper edges [ms] (the last bucket is open).
@@ -344,10 +344,7 @@ class Plant:
         return metrics
 
     def _flush(self, final: bool = False) -> None:
-        stop = self.world.step_index + (1 if final else 0)
-        for row in self.world.rows(self._rows_written, stop):
-            self._csv_writer.writerow(_format_row(row))
-        self._rows_written = max(self._rows_written, stop)
+        self._rows_written = write_new_rows(self.world, self._csv_writer, self._rows_written, final)
         assert self._csv is not None
         self._csv.flush()
         file = getattr(self._log, "file", None)

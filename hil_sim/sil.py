@@ -297,10 +297,7 @@ class SilRun:
         """Append the trajectory rows that are complete (every row but the current one, or all when final)."""
         if self._csv_writer is None:
             return
-        stop = self.world.step_index + (1 if final else 0)
-        for row in self.world.rows(self._rows_written, stop):
-            self._csv_writer.writerow(_format_row(row))
-        self._rows_written = max(self._rows_written, stop)
+        self._rows_written = write_new_rows(self.world, self._csv_writer, self._rows_written, final)
         assert self._csv is not None
         self._csv.flush()
 
@@ -597,6 +594,15 @@ class _NullWriter:
 
     def stop(self) -> None:
         pass
+
+
+def write_new_rows(world: World, writer: Any, written: int, final: bool = False) -> int:
+    """Write the world's trajectory rows from ``written`` on that are complete (every row but the current one, or
+    all when ``final``) with the csv ``writer``; returns the number of rows written so far."""
+    stop = world.step_index + (1 if final else 0)
+    for row in world.rows(written, stop):
+        writer.writerow(_format_row(row))
+    return max(written, stop)
 
 
 def _format_row(row: tuple[Any, ...]) -> list[Any]:
