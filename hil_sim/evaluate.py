@@ -781,6 +781,7 @@ SCALARS: tuple[tuple[str, str, str], ...] = (
     ("max_inverse_ttc.max", "1/s", "peak 1/TTC, higher of the followers"),
     ("min_ttc.f1", "s", "minimum TTC, follower 1 (runs whose gap never closed left out)"),
     ("min_ttc.f2", "s", "minimum TTC, follower 2 (runs whose gap never closed left out)"),
+    ("min_ttc.min", "s", "minimum TTC, lower of the followers (a follower whose gap never closed does not count)"),
     ("solver_failures.total", "", "steps whose compiled solve failed, both followers"),
     ("min_gap.f1", "m", "minimum following distance, follower 1"),
     ("min_gap.f2", "m", "minimum following distance, follower 2"),
@@ -833,6 +834,10 @@ def scalars(metrics: dict[str, Any]) -> dict[str, float | None]:
             continue
         if name == "collisions":
             out[key] = _num(metrics.get("follower_collisions_whole_run"))
+            continue
+        if key == "min_ttc.min":  # a missing TTC is an infinite one: it cannot be the minimum
+            ttcs = [v for v in map(_num, metrics.get("min_ttc") or []) if v is not None]
+            out[key] = min(ttcs) if ttcs else None
             continue
         value = metrics.get(name)
         if isinstance(value, dict):

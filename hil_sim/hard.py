@@ -417,6 +417,40 @@ def summary(doc: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
+def paired_min_ttc(doc: dict[str, Any]) -> list[dict[str, Any]]:
+    """Per hard cell (scenario and layer): SDHL minus baseline in the run's minimum TTC (lower follower), paired by
+    seed, from the campaign's aggregate (``min_ttc.min``, :func:`hil_sim.eval_stats.paired_difference`: mean
+    difference with a Student-t 95 % CI). ``verdict`` is ``below`` when the whole CI is below 0 (SDHL's min TTC is
+    lower), ``above`` when it is above 0, ``below (n.s.)`` / ``above (n.s.)`` / ``equal`` otherwise."""
+    means: dict[tuple[str, str], float | None] = {}
+    for e in doc.get("aggregate", []):
+        if e.get("case") == "hard" and e.get("controller") in ("sdhl", "baseline"):
+            means[(e["cell"], e["controller"])] = ((e.get("metrics") or {}).get("min_ttc.min") or {}).get("mean")
+    out = []
+    for e in doc.get("aggregate", []):
+        if e.get("case") != "hard" or e.get("controller") != "sdhl-baseline":
+            continue
+        p = (e.get("paired") or {}).get("min_ttc.min") or {}
+        diff, ci = p.get("mean_diff"), p.get("ci95")
+        if diff is None:
+            verdict = "no pairs"
+        elif ci and ci[0] is not None and ci[1] is not None and ci[1] < 0.0:
+            verdict = "below"
+        elif ci and ci[0] is not None and ci[1] is not None and ci[0] > 0.0:
+            verdict = "above"
+        elif abs(diff) < 1e-9:
+            verdict = "equal"
+        else:
+            verdict = "below (n.s.)" if diff < 0.0 else "above (n.s.)"
+        out.append({"cell": e["cell"], "scenario": e.get("scenario"), "safety": e.get("safety"),
+                    "n_pairs": p.get("n_pairs", 0), "sdhl_mean": means.get((e["cell"], "sdhl")),
+                    "baseline_mean": means.get((e["cell"], "baseline")), "mean_diff": diff, "ci95": ci,
+                    "verdict": verdict})
+    order = {s.name: i for i, s in enumerate(SCENARIOS)}
+    out.sort(key=lambda r: (order.get(r["scenario"], 99), r["safety"] != "on"))
+    return out
+
+
 def _f(x: Any, d: int = 2) -> str:
     if x is None:
         return "–"
@@ -450,6 +484,23 @@ def report_lines(doc: dict[str, Any]) -> list[str]:
           "With the layer **off**: " + ("; ".join(f"{s} ({c})" for s, c in off) if off else "none") + ".",
           "",
           "With the layer **on**: " + ("; ".join(f"{s} ({c})" for s, c in on) if on else "none") + ".", ""]
+    ttc = paired_min_ttc(doc)
+    if ttc:
+        L += ["## Min TTC: SDHL against the baseline, paired by seed", "",
+              "The run's minimum TTC (lower follower; a cut-in car's included), SDHL minus baseline over the seeds "
+              "both ran, mean with a Student-t 95 % CI (wide with few seeds: t quantile 12.7 at 2). *below*: the "
+              "whole CI is below 0, SDHL's min TTC is lower; *(n.s.)*: the CI contains 0.", "",
+              "| scenario | layer | pairs | SDHL mean (s) | baseline mean (s) | SDHL − baseline (s) | 95 % CI | "
+              "verdict |", "|---|---|---|---|---|---|---|---|"]
+        for r in ttc:
+            ci = r["ci95"]
+            ci_s = f"[{_f(ci[0], 3)}, {_f(ci[1], 3)}]" if ci and ci[0] is not None else "–"
+            verdict = f"**{r['verdict']}**" if r["verdict"].startswith("below") else r["verdict"]
+            L.append(f"| {r['scenario']} | {r['safety']} | {r['n_pairs']} | {_f(r['sdhl_mean'])} | "
+                     f"{_f(r['baseline_mean'])} | {_f(r['mean_diff'], 3)} | {ci_s} | {verdict} |")
+        below = [f"{r['scenario']} ({r['safety']}, {r['verdict']})" for r in ttc if r["verdict"].startswith("below")]
+        L += ["", "SDHL's min TTC is below the baseline's in: " + ("; ".join(below) if below else "no cell") + ".",
+              ""]
     oob = sum(r["out_of_bounds"] or 0 for r in rows)
     L += [f"Commands outside their bounds ([a_emergency, a_max] for layer commands, [a_min, a_max] otherwise): {oob}.",
           ""]

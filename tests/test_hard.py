@@ -164,3 +164,46 @@ def test_warm_up_scenario_slows_and_recovers_before_the_stop() -> None:
     assert min(speeds[:60]) == pytest.approx(15.0, abs=0.11) and speeds[75] == pytest.approx(17.0)
     assert speeds[-1] == 0.0
     assert seen.fingerprint_data() != plain.fingerprint_data()
+
+
+def test_min_ttc_scalar_is_the_lower_follower_and_ignores_a_gap_that_never_closed() -> None:
+    from hil_sim.evaluate import scalars
+
+    assert scalars({"min_ttc": [2.5, 0.7]})["min_ttc.min"] == 0.7
+    assert scalars({"min_ttc": [None, 1.9]})["min_ttc.min"] == 1.9
+    assert scalars({"min_ttc": [None, None]})["min_ttc.min"] is None
+    assert scalars({"min_ttc": [0.0, 3.0]})["min_ttc.min"] == 0.0  # a contact
+
+
+def _ttc_doc(pairs: dict[tuple[str, str], tuple[list[float], list[float]]]) -> dict:
+    """A campaign document whose aggregate holds the hard cells' min TTC per controller and paired."""
+    from hil_sim.eval_stats import mean_ci, paired_difference
+
+    agg = []
+    for (scenario, safety), (s, b) in pairs.items():
+        base = {"cell": f"hard_{scenario}_{safety}", "case": "hard", "scenario": scenario, "safety": safety}
+        agg.append({**base, "controller": "sdhl", "metrics": {"min_ttc.min": mean_ci(s)}})
+        agg.append({**base, "controller": "baseline", "metrics": {"min_ttc.min": mean_ci(b)}})
+        agg.append({**base, "controller": "sdhl-baseline", "paired": {"min_ttc.min": paired_difference(s, b)}})
+    return {"campaign": {"seeds": 3}, "runs": [], "aggregate": agg}
+
+
+def test_paired_min_ttc_says_where_sdhl_is_below_the_baseline() -> None:
+    doc = _ttc_doc({
+        ("hv_stop_v17_a8", "on"): ([0.60, 0.62, 0.61], [0.70, 0.73, 0.71]),  # consistently lower: below
+        ("hv_stop_v17_a8", "off"): ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0]),
+        ("frame_loss_d1", "on"): ([3.5, 3.4, 3.6], [1.9, 2.0, 1.8]),
+        ("cutin_f1_g5", "on"): ([0.9, 0.5, 0.8], [0.7, 0.8, 0.6]),  # noisy: not significant
+    })
+    rows = {(r["scenario"], r["safety"]): r for r in hard.paired_min_ttc(doc)}
+    assert rows[("hv_stop_v17_a8", "on")]["verdict"] == "below"
+    assert rows[("hv_stop_v17_a8", "on")]["mean_diff"] == pytest.approx(-0.1033, abs=1e-3)
+    assert rows[("hv_stop_v17_a8", "on")]["ci95"][1] < 0.0 and rows[("hv_stop_v17_a8", "on")]["n_pairs"] == 3
+    assert rows[("hv_stop_v17_a8", "off")]["verdict"] == "equal"
+    assert rows[("frame_loss_d1", "on")]["verdict"] == "above"
+    assert rows[("cutin_f1_g5", "on")]["verdict"] == "above (n.s.)"
+    text = "\n".join(hard.report_lines(doc))
+    assert "## Min TTC: SDHL against the baseline, paired by seed" in text
+    assert "SDHL's min TTC is below the baseline's in: hv_stop_v17_a8 (on, below)." in text
+    doc = _ttc_doc({("frame_loss_d1", "on"): ([3.5, 3.4, 3.6], [1.9, 2.0, 1.8])})
+    assert "SDHL's min TTC is below the baseline's in: no cell." in "\n".join(hard.report_lines(doc))
