@@ -388,7 +388,7 @@ def _per_run(run: dict[str, Any]) -> dict[str, Any]:
             "min_ps": low("min_ps"), "peak_decel": high("peak_decel"),
             "interventions": sum(m.get("safety_interventions") or [0]),
             "emergency": sum(m.get("safety_emergency_steps") or [0]), "min_slack": low("safety_min_slack"),
-            "final_gap": low("final_standstill_gap"), "accel_range": high("accel_range"),
+            "final_gap": low("final_standstill_gap"), "accel_range": high("accel_range"), "rms_jerk": high("rms_jerk"),
             "out_of_bounds": int(m.get("commands_out_of_bounds") or 0)}
 
 
@@ -411,17 +411,22 @@ def summary(doc: dict[str, Any]) -> list[dict[str, Any]]:
                     "peak_decel": worst("peak_decel", max), "interventions": worst("interventions", sum),
                     "emergency_steps": worst("emergency", sum), "min_slack": worst("min_slack", min),
                     "final_standstill_gap": worst("final_gap", min), "accel_range": worst("accel_range", max),
+                    "rms_jerk": worst("rms_jerk", max),
                     "out_of_bounds": worst("out_of_bounds", sum)})
     order = {s.name: i for i, s in enumerate(SCENARIOS)}
     out.sort(key=lambda r: (order.get(r["scenario"], 99), r["controller"] != "sdhl", r["safety"] != "on"))
     return out
 
 
+TTC_EQUAL = 1e-3  # s: a mean min-TTC difference below this is "equal" (both collide: 0 s; far below a 0.1 s step)
+
+
 def paired_min_ttc(doc: dict[str, Any]) -> list[dict[str, Any]]:
     """Per hard cell (scenario and layer): SDHL minus baseline in the run's minimum TTC (lower follower), paired by
     seed, from the campaign's aggregate (``min_ttc.min``, :func:`hil_sim.eval_stats.paired_difference`: mean
     difference with a Student-t 95 % CI). ``verdict`` is ``below`` when the whole CI is below 0 (SDHL's min TTC is
-    lower), ``above`` when it is above 0, ``below (n.s.)`` / ``above (n.s.)`` / ``equal`` otherwise."""
+    lower), ``above`` when it is above 0, ``equal`` when the mean difference is under :data:`TTC_EQUAL`, ``below
+    (n.s.)`` / ``above (n.s.)`` otherwise."""
     means: dict[tuple[str, str], float | None] = {}
     for e in doc.get("aggregate", []):
         if e.get("case") == "hard" and e.get("controller") in ("sdhl", "baseline"):
@@ -434,12 +439,12 @@ def paired_min_ttc(doc: dict[str, Any]) -> list[dict[str, Any]]:
         diff, ci = p.get("mean_diff"), p.get("ci95")
         if diff is None:
             verdict = "no pairs"
+        elif abs(diff) < TTC_EQUAL:
+            verdict = "equal"
         elif ci and ci[0] is not None and ci[1] is not None and ci[1] < 0.0:
             verdict = "below"
         elif ci and ci[0] is not None and ci[1] is not None and ci[0] > 0.0:
             verdict = "above"
-        elif abs(diff) < 1e-9:
-            verdict = "equal"
         else:
             verdict = "below (n.s.)" if diff < 0.0 else "above (n.s.)"
         out.append({"cell": e["cell"], "scenario": e.get("scenario"), "safety": e.get("safety"),
@@ -507,6 +512,53 @@ def report_lines(doc: dict[str, Any]) -> list[str]:
     return L
 
 
+def comparison_lines(docs: dict[str, dict[str, Any]]) -> list[str]:
+    """A Markdown table of several hard-grid campaigns side by side (e.g. ``{"hinge": doc, "cvar": doc}``): per
+    scenario, layer and controller, each campaign's collided runs, min gap, min TTC, peak deceleration, layer
+    interventions, accel range and RMS jerk (worst over the seeds, as in :func:`summary`)."""
+    labels = list(docs)
+    rows: dict[tuple[str, str, str], dict[str, dict[str, Any]]] = {}
+    for label, doc in docs.items():
+        for r in summary(doc):
+            rows.setdefault((r["scenario"], r["safety"], r["controller"]), {})[label] = r
+    cols = (("collided", "collided", 0), ("min gap", "min_gap", 2), ("min TTC", "min_ttc", 2),
+            ("peak decel", "peak_decel", 2), ("interv.", "interventions", 0), ("accel range", "accel_range", 2),
+            ("RMS jerk", "rms_jerk", 2))
+    head = "| scenario | layer | controller | " + " | ".join(f"{c} ({'/'.join(labels)})" for c, _, _ in cols) + " |"
+    L = [head, "|---|---|---|" + "---|" * len(cols)]
+    order = {s.name: i for i, s in enumerate(SCENARIOS)}
+    for key in sorted(rows, key=lambda k: (order.get(k[0], 99), k[1] != "on", k[2] != "sdhl")):
+        cells = []
+        for _, name, d in cols:
+            vals = [rows[key].get(label, {}).get(name) for label in labels]
+            cells.append(" / ".join("–" if v is None else (f"{v:.{d}f}" if d else str(v)) for v in vals))
+        L.append(f"| {key[0]} | {key[1]} | {key[2]} | " + " | ".join(cells) + " |")
+    return L
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m hil_sim.hard compare LABEL=metrics.json ...``: :func:`comparison_lines` of the campaigns."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m hil_sim.hard")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    cp = sub.add_parser("compare", help="hard-grid campaigns side by side (Markdown)")
+    cp.add_argument("campaigns", nargs="+", metavar="LABEL=METRICS_JSON")
+    args = ap.parse_args(argv)
+    docs: dict[str, dict[str, Any]] = {}
+    for item in args.campaigns:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            ap.error(f"campaign {item!r}: expected LABEL=path/to/metrics.json")
+        try:
+            docs[label] = json.loads(Path(path).read_text())
+        except (OSError, ValueError) as exc:
+            ap.error(f"campaign {label}: cannot read {path}: {exc}")
+    print("\n".join(comparison_lines(docs)))
+    return 0
+
+
 def write_hard_report(doc: dict[str, Any], out: Path) -> dict[str, Any]:
     """``report.md`` of a hard-grid campaign (no figures)."""
     out = Path(out)
@@ -515,3 +567,7 @@ def write_hard_report(doc: dict[str, Any], out: Path) -> dict[str, Any]:
     tmp.write_text("\n".join(report_lines(doc)) + "\n")
     tmp.replace(report)
     return {"report": str(report), "figures": []}
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
