@@ -392,13 +392,16 @@ def _per_run(run: dict[str, Any]) -> dict[str, Any]:
             "out_of_bounds": int(m.get("commands_out_of_bounds") or 0)}
 
 
-def summary(doc: dict[str, Any]) -> list[dict[str, Any]]:
-    """Per (scenario, controller, layer): runs, runs with a follower collision, and the worst of each MOE."""
+def summary(doc: dict[str, Any], case: str = "hard") -> list[dict[str, Any]]:
+    """Per (scenario, controller, layer): runs, runs with a follower collision, and the worst of each MOE. For
+    another grid (``case="human"``, say) every run of it is one scenario, ``all``."""
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for run in doc["runs"]:
-        if run.get("case") != "hard":
+        if run.get("case") != case:
             continue
-        groups.setdefault((run["scenario"], run["controller"], run["safety"]), []).append(_per_run(run))
+        key = (run["scenario"] if case == "hard" else "all", run["controller"],
+               run.get("safety") or (doc.get("campaign") or {}).get("safety") or "on")
+        groups.setdefault(key, []).append(_per_run(run))
     out = []
     for (scenario, ctrl, safety), rows in groups.items():
         def worst(key: str, fn: Callable[..., Any], rows: list[dict[str, Any]] = rows) -> Any:
@@ -512,14 +515,14 @@ def report_lines(doc: dict[str, Any]) -> list[str]:
     return L
 
 
-def comparison_lines(docs: dict[str, dict[str, Any]]) -> list[str]:
+def comparison_lines(docs: dict[str, dict[str, Any]], case: str = "hard") -> list[str]:
     """A Markdown table of several hard-grid campaigns side by side (e.g. ``{"hinge": doc, "cvar": doc}``): per
     scenario, layer and controller, each campaign's collided runs, min gap, min TTC, peak deceleration, layer
     interventions, accel range and RMS jerk (worst over the seeds, as in :func:`summary`)."""
     labels = list(docs)
     rows: dict[tuple[str, str, str], dict[str, dict[str, Any]]] = {}
     for label, doc in docs.items():
-        for r in summary(doc):
+        for r in summary(doc, case):
             rows.setdefault((r["scenario"], r["safety"], r["controller"]), {})[label] = r
     cols = (("collided", "collided", 0), ("min gap", "min_gap", 2), ("min TTC", "min_ttc", 2),
             ("peak decel", "peak_decel", 2), ("interv.", "interventions", 0), ("accel range", "accel_range", 2),
@@ -545,6 +548,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     cp = sub.add_parser("compare", help="hard-grid campaigns side by side (Markdown)")
     cp.add_argument("campaigns", nargs="+", metavar="LABEL=METRICS_JSON")
+    cp.add_argument("--case", default="hard", help="the runs' grid: hard (per scenario, default) or e.g. human "
+                                                   "(all its runs as one row per controller and layer)")
     args = ap.parse_args(argv)
     docs: dict[str, dict[str, Any]] = {}
     for item in args.campaigns:
@@ -555,7 +560,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             docs[label] = json.loads(Path(path).read_text())
         except (OSError, ValueError) as exc:
             ap.error(f"campaign {label}: cannot read {path}: {exc}")
-    print("\n".join(comparison_lines(docs)))
+    print("\n".join(comparison_lines(docs, args.case)))
     return 0
 
 

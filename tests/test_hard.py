@@ -207,3 +207,32 @@ def test_paired_min_ttc_says_where_sdhl_is_below_the_baseline() -> None:
     assert "SDHL's min TTC is below the baseline's in: hv_stop_v17_a8 (on, below)." in text
     doc = _ttc_doc({("frame_loss_d1", "on"): ([3.5, 3.4, 3.6], [1.9, 2.0, 1.8])})
     assert "SDHL's min TTC is below the baseline's in: no cell." in "\n".join(hard.report_lines(doc))
+
+
+def _run(scenario: str, ctrl: str, safety: str, min_gap: float, jerk: float, case: str = "hard") -> dict:
+    return {"case": case, "scenario": scenario, "controller": ctrl, "safety": safety, "seed": 0,
+            "metrics": {"min_gap": [min_gap, 9.0], "min_ttc": [1.0, 2.0], "peak_decel": [5.0, 4.0],
+                        "safety_interventions": [3, 1], "accel_range": [6.0, 5.0], "rms_jerk": [jerk, 0.5],
+                        "collisions_detail": [{"rear": 2}] if min_gap < 0 else []}}
+
+
+def test_comparison_lines_put_campaigns_side_by_side_and_the_cli_checks_its_arguments(tmp_path: Path) -> None:
+    a = {"runs": [_run("hv_stop_v17_a8", "sdhl", "on", 2.0, 6.1), _run("hv_stop_v17_a8", "sdhl", "off", -5.0, 3.9)]}
+    b = {"runs": [_run("hv_stop_v17_a8", "sdhl", "on", 4.25, 3.6), _run("hv_stop_v17_a8", "sdhl", "off", 1.0, 3.0)]}
+    lines = hard.comparison_lines({"hinge": a, "cvar": b})
+    assert "collided (hinge/cvar)" in lines[0] and "RMS jerk (hinge/cvar)" in lines[0]
+    on = next(x for x in lines if "| on |" in x)
+    assert "| 2.00 / 4.25 |" in on and "| 6.10 / 3.60 |" in on and "| 4 / 4 |" in on
+    off = next(x for x in lines if "| off |" in x)
+    assert "| 1 / 0 |" in off
+    human = {"runs": [_run(None, "sdhl", "on", 3.0, 1.0, case="human")]}
+    assert "| all | on | sdhl |" in "\n".join(hard.comparison_lines({"x": human}, "human"))
+    p = tmp_path / "a.json"
+    p.write_text(json.dumps(a))
+    out = subprocess.run([sys.executable, "-m", "hil_sim.hard", "compare", f"hinge={p}"], capture_output=True,
+                         text=True, cwd=ROOT)
+    assert out.returncode == 0 and "hv_stop_v17_a8" in out.stdout
+    for bad in ("nolabel", f"x={tmp_path / 'missing.json'}"):
+        out = subprocess.run([sys.executable, "-m", "hil_sim.hard", "compare", bad], capture_output=True, text=True,
+                             cwd=ROOT)
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()[-1]) > 0
