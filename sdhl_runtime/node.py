@@ -89,6 +89,11 @@ from .solver import DEFAULT_BUILD_DIR, Controller, StepResult
 from .state import ControllerInput
 
 _SOLVE_TIME_MAX_US = 1_000_000
+# The identified lag (docs/safety.md): a step counts as evidence only if the measured acceleration moved by two
+# Accel steps, the command was this far from it (m/s^2), and its own lag is within this share of the estimate.
+_LAG_MOVED = 0.02
+_LAG_EXCITED = 1.0
+_LAG_AGREE = 0.3
 _COMMAND_DECIMALS = 2  # AccelDesired's step in sdhl.dbc is 0.01 m/s^2: what the actuator receives
 _COMMAND_RESOLUTION = 10.0 ** -_COMMAND_DECIMALS
 # Half the 0.01 step of Speed, Accel, RadarGap and RadarRangeRate in sdhl.dbc: the safety layer takes each sensor value
@@ -569,9 +574,24 @@ class ControllerNode:
         if self.safety is not None and self.lag_tracker is not None:
             # a plant slower than the model, once identified, is what the layer certifies against (docs/safety.md);
             # an actuator that does not respond at all (rho >= 1: no finite lag) is the monitor's alarm, not a lag
-            tau = self.safety.assume_lag(self.lag_tracker.update(self.actuator_monitor.tau_estimate))
+            tau = self.safety.assume_lag(self.lag_tracker.update(
+                self._lag_evidence(old.accel, new.accel, self.last_command)))
             if tau > self.stats.safety_assumed_lag:
                 self.stats.safety_assumed_lag = tau
+
+    def _lag_evidence(self, a_then: float, a_now: float, command: float) -> float | None:
+        """The monitor's lag estimate, if this step supports it: the measured acceleration moved (a frozen sensor
+        is not a slow actuator), the step was excited (``|a - u|`` >= 1 m/s^2), and the step's own lag agrees
+        with the estimate within 30 % (the monitor's memory may still hold data from before a fault)."""
+        est = self.actuator_monitor.tau_estimate
+        x, y = a_then - command, a_now - command
+        if est is None or abs(a_now - a_then) < _LAG_MOVED or abs(x) < _LAG_EXCITED:
+            return None
+        rho = y / x
+        if not 0.0 < rho < 1.0:
+            return None
+        tau = -self.config.vehicle.dt / math.log(rho)
+        return est if abs(tau - est) <= _LAG_AGREE * est else None
 
     @property
     def rejected(self) -> dict[str, int]:

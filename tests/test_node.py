@@ -526,3 +526,23 @@ def test_sdhl_node_safety_switch_reaches_the_node(build_dir):
         assert (proc.node.safety is not None) is on
     with pytest.raises(SystemExit):
         parser.parse_args(["node", "--channel", "vcan0", "--follower", "1", "--safety", "maybe"])
+
+
+def test_a_frozen_acceleration_sensor_is_not_taken_for_a_slow_actuator(build_dir):
+    """The lag evidence gate: the monitor's estimate reaches the tracker only at a step whose acceleration moved,
+    that was excited, and whose own lag agrees with the estimate (a stuck sensor drifts the estimate toward 1)."""
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    mon = node.actuator_monitor
+    rho = math.exp(-0.1 / 0.8)
+    a, u = 0.0, -5.0
+    for _ in range(6):  # a 0.8 s actuator braking: the estimate is 0.8 s
+        a_next = u + (a - u) * rho
+        mon.update(a, a_next, u, 17.0)
+        a = a_next
+    assert mon.tau_estimate == pytest.approx(0.8, abs=1e-6)
+    a_next = u + (a - u) * rho
+    assert node._lag_evidence(a, a_next, u) == pytest.approx(0.8)  # noqa: SLF001 - a consistent step
+    assert node._lag_evidence(a, a, u) is None  # noqa: SLF001 - frozen: the acceleration did not move
+    assert node._lag_evidence(-4.5, -4.6, -5.0) is None  # noqa: SLF001 - |a - u| < 1 m/s^2: not excited
+    fast = u + (a - u) * math.exp(-0.1 / 0.3)
+    assert node._lag_evidence(a, fast, u) is None  # noqa: SLF001 - this step says 0.3 s, the estimate 0.8 s
