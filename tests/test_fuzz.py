@@ -220,10 +220,13 @@ def test_node_fuzz_forty_thousand_frames(build_dir):
             elif what == "frame":
                 feed(payload)  # type: ignore[arg-type]
             else:
+                emergency_before = node.stats.safety_emergency
                 for out in node.tick(clock["n"] * 100_000_000):
                     d = can_dbc.decode(out)  # the node's own frames are always valid
                     if isinstance(d.message, AccelCommand):
-                        assert A_MIN <= d.message.accel <= A_MAX and math.isfinite(d.message.accel)
+                        # below the comfort bound only when the safety layer commanded it, down to its capacity
+                        low = node.a_emergency if node.stats.safety_emergency > emergency_before else A_MIN
+                        assert low <= d.message.accel <= A_MAX and math.isfinite(d.message.accel)
                 clock["n"] += 1
                 seen["ticks"] += 1
         st_ = node.stats
