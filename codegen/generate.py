@@ -71,7 +71,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         a_max=repr(v.a_max),
         limits_id=LIMITS.index(v.limits),
         **{f"lim_{k}_{end}": repr(val) for end, row in zip(("slow", "fast"), ISO15622_ENVELOPE)
-           for k, val in zip(("v", "lo", "hi"), row)},
+           for k, val in zip(("v", "lo", "hi"), row[:3])},
         v0=repr(d.v0),
         beta=repr(d.beta),
         s_c=repr(d.s_c),

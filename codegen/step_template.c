@@ -882,8 +882,9 @@ int ${prefix}_solve_backup(void *workspace, double *U_out, double *out) {
 void ${prefix}_command_bounds(double v, double *lo, double *hi) {
     if (LIMITS == 1) {
         double f = clampd((v - LIM_V_SLOW) / (LIM_V_FAST - LIM_V_SLOW), 0.0, 1.0);
-        *lo = LIM_LO_SLOW + f * (LIM_LO_FAST - LIM_LO_SLOW);
-        *hi = LIM_HI_SLOW + f * (LIM_HI_FAST - LIM_HI_SLOW);
+        /* within the vehicle's own [AMIN, AMAX]: the profile narrows the commands, never widens them */
+        *lo = clampd(LIM_LO_SLOW + f * (LIM_LO_FAST - LIM_LO_SLOW), AMIN, AMAX);
+        *hi = clampd(LIM_HI_SLOW + f * (LIM_HI_FAST - LIM_HI_SLOW), AMIN, AMAX);
     } else {
         *lo = AMIN;
         *hi = AMAX;

@@ -165,8 +165,9 @@ class TreeSpec:
 
 
 LIMITS = ("paper", "iso15622")
-# ISO 15622 (ACC) acceleration envelope: (speed, lower, upper) at the low- and high-speed ends, linear between
-ISO15622_ENVELOPE = ((5.0, -5.0, 4.0), (20.0, -3.5, 2.0))
+# ISO 15622 (ACC) envelope: (speed m/s, lower m/s^2, upper m/s^2, jerk limit m/s^3) at the low- and high-speed ends,
+# linear between
+ISO15622_ENVELOPE = ((5.0, -5.0, 4.0, 5.0), (20.0, -3.5, 2.0, 2.5))
 
 
 @dataclass(frozen=True)
@@ -196,19 +197,32 @@ class Vehicle:
             raise ConfigError("vehicle.limits", f"must be one of {', '.join(LIMITS)}, got {self.limits!r}")
 
     def command_bounds(self, v: float) -> tuple[float, float]:
-        """The command bounds at ego speed ``v`` under the limits profile (the compiled step has the same)."""
+        """The command bounds at ego speed ``v`` under the limits profile (the compiled step has the same). The
+        profile narrows [a_min, a_max], never widens it: with the default a_max = 3 m/s^2, ISO 15622's +4 m/s^2
+        below 5 m/s is capped at the vehicle's 3."""
         if self.limits == "paper":
             return self.a_min, self.a_max
-        (v_slow, lo_slow, hi_slow), (v_fast, lo_fast, hi_fast) = ISO15622_ENVELOPE
-        f = min(max((v - v_slow) / (v_fast - v_slow), 0.0), 1.0)
-        return lo_slow + f * (lo_fast - lo_slow), hi_slow + f * (hi_fast - hi_slow)
+        f = self._iso_fraction(v)
+        (_, lo_slow, hi_slow, _), (_, lo_fast, hi_fast, _) = ISO15622_ENVELOPE
+        return max(lo_slow + f * (lo_fast - lo_slow), self.a_min), min(hi_slow + f * (hi_fast - hi_slow), self.a_max)
+
+    def jerk_limit(self, v: float) -> float | None:
+        """ISO 15622's jerk limit (m/s^3) at ego speed ``v`` for every command the node sends; None under "paper"."""
+        if self.limits == "paper":
+            return None
+        f = self._iso_fraction(v)
+        (_, _, _, j_slow), (_, _, _, j_fast) = ISO15622_ENVELOPE
+        return j_slow + f * (j_fast - j_slow)
+
+    @staticmethod
+    def _iso_fraction(v: float) -> float:
+        (v_slow, *_), (v_fast, *_) = ISO15622_ENVELOPE
+        return min(max((v - v_slow) / (v_fast - v_slow), 0.0), 1.0)
 
     @property
     def command_envelope(self) -> tuple[float, float]:
-        """The widest command bounds over all speeds: what a receiver may see."""
-        if self.limits == "paper":
-            return self.a_min, self.a_max
-        return min(p[1] for p in ISO15622_ENVELOPE), max(p[2] for p in ISO15622_ENVELOPE)
+        """The widest command bounds over all speeds: what a receiver may see (the profiles stay inside it)."""
+        return self.a_min, self.a_max
 
     def desired_leader_gap(self, follower_index: int) -> float:
         """h_L* of follower k: k gaps plus the k-1 vehicles in between."""

@@ -441,6 +441,13 @@ class ControllerNode:
             faults |= Fault.SOLVER_FAULT
             command = shaper.stop(last, float("nan"))
         command = min(max(command, vmin), vmax)  # a controller never emits a command outside its bounds
+        jerk = self.config.vehicle.jerk_limit(ego_msg.speed) if ego_msg is not None else None
+        if jerk is not None:
+            # limits profile iso15622: its speed-dependent bounds and jerk limit on every command sent (the safety
+            # layer below may still brake harder: an emergency is not a comfort case)
+            lo, hi = self.config.vehicle.command_bounds(ego_msg.speed)
+            step = jerk * self.timing.period_ns * 1e-9
+            command = min(max(min(max(command, last - step), last + step), lo), hi)
         if self.safety is not None:
             command, plan = self._safe(command, plan, now_ns, ego)
         self.last_result = result

@@ -478,12 +478,15 @@ def test_iso15622_limits_bound_the_plan_by_speed_and_match_the_reference():
     fn = getattr(ctrl._lib, f"{config.solver_name}_command_bounds")
     fn.argtypes = (ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p)
     lo, hi = ctypes.c_double(), ctypes.c_double()
-    for v, want in ((0.0, (-5.0, 4.0)), (5.0, (-5.0, 4.0)), (12.5, (-4.25, 3.0)), (20.0, (-3.5, 2.0)),
-                    (33.0, (-3.5, 2.0))):
+    # ISO 15622's envelope inside the vehicle's [-5, 3]: its +4 below 5 m/s is capped at 3
+    for v, want in ((0.0, (-5.0, 3.0)), (5.0, (-5.0, 3.0)), (12.5, (-4.25, 3.0)), (16.0, (-3.9, 2.4)),
+                    (20.0, (-3.5, 2.0)), (33.0, (-3.5, 2.0))):
         fn(v, ctypes.byref(lo), ctypes.byref(hi))
         assert (lo.value, hi.value) == pytest.approx(want, abs=1e-12)
         assert config.vehicle.command_bounds(v) == pytest.approx(want, abs=1e-12)
-    assert config.vehicle.command_envelope == (-5.0, 4.0)
+    assert config.vehicle.command_envelope == (-5.0, 3.0)
+    assert config.vehicle.jerk_limit(0.0) == 5.0 and config.vehicle.jerk_limit(30.0) == 2.5
+    assert SDHL.vehicle.jerk_limit(10.0) is None
     at_bound = 0
     for s in [*STATES[:80], *_kink_sweep(40, seed=5)]:
         r = ctrl.step(s)

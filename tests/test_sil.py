@@ -310,3 +310,38 @@ def test_platoon_stops_at_least_d0_behind_and_restarts_smoothly(build_dir, contr
         assert float(np.max(jerk)) <= 10.0
         assert traj.v[-1, i] > 10.0
     assert res.metrics["commands_out_of_bounds"] == 0
+
+
+@pytest.mark.parametrize("controller", ["sdhl", "baseline"])
+def test_iso15622_limits_bound_every_command_by_speed_and_jerk(controller, tmp_path):
+    """limits: iso15622 -- every command the nodes send stays inside the profile's bounds at the ego speed and moves
+    by at most its jerk limit per period (a 0.01 m/s^2 bus step of rounding), unless the safety layer braked."""
+    import csv
+    import dataclasses
+
+    from _solvers import ensure
+
+    config = dataclasses.replace(SdhlConfig(controller=controller),
+                                 vehicle=dataclasses.replace(SdhlConfig().vehicle, limits="iso15622"))
+    where = ensure(config)
+    _, res = run_sil(where, "virtual", out=tmp_path, controller=controller, duration=40.0, config=config)
+    assert res.metrics["collisions"] == [0, 0]
+    veh, dt = config.vehicle, config.vehicle.dt
+    with open(tmp_path / "trajectories.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["u"] not in ("", None)]
+    by_vehicle: dict[str, list[dict[str, str]]] = {}
+    for r in rows:
+        by_vehicle.setdefault(r["vehicle"], []).append(r)
+    checked = moved = 0
+    for series in by_vehicle.values():
+        for prev, cur in zip(series, series[1:]):
+            # the node samples the ego speed between the two rows' speeds: bounds and limit over that interval
+            speeds = (float(prev["v"]), float(cur["v"]))
+            u, u_prev = float(cur["u"]), float(prev["u"])
+            lo = min(veh.command_bounds(v)[0] for v in speeds)
+            hi = max(veh.command_bounds(v)[1] for v in speeds)
+            assert lo - 0.011 <= u <= hi + 0.011, (cur, lo, hi)
+            assert abs(u - u_prev) <= max(veh.jerk_limit(v) for v in speeds) * dt + 0.011, (prev, cur)
+            checked += 1
+            moved += abs(u - u_prev) > 0.2
+    assert checked > 500 and moved > 5
