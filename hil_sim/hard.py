@@ -49,6 +49,7 @@ from sdhl_runtime.errors import ConfigError
 from .evaluate import Cell
 from .profiles import CRUISE_SPEED, PiecewiseAccelProfile
 from .vehicles import ovm_equilibrium_gap
+from .world import simulated_human
 
 # bump when a scenario's definition changes (it is in every run's fingerprint); 2: the node's layer assumes an
 # identified lag, the warm-up scenario
@@ -283,7 +284,7 @@ class HardCell(Cell):
                 leader = _brake_profile(s.speed, a_lead, settle + reaction, duration, s.range, name="leader",
                                         warmup=s.warmup)
                 if s.kind == "late_brake":
-                    gap0 = ovm_equilibrium_gap(config.driver, s.speed)
+                    gap0 = ovm_equilibrium_gap(simulated_human(config), s.speed)
                 else:
                     gap0 = s.speed * (s.reaction + s.jitter) + 6.0
 

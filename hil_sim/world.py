@@ -31,11 +31,16 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from sdhl_runtime.config import SdhlConfig
+from sdhl_runtime.config import DriverModel, SdhlConfig
 from sdhl_runtime.errors import ConfigError, SdhlError
 
 from .profiles import PiecewiseAccelProfile, Scenario
 from .vehicles import LEADER_ACCEL_LIMITS, Follower, HumanLeader, ovm_equilibrium_gap
+
+
+def simulated_human(config: SdhlConfig) -> DriverModel:
+    """The driver model of the simulated human leader for ``config`` (see ``World``)."""
+    return config.driver if config.driver.model == "paper" else DriverModel()
 
 FloatArray = NDArray[np.float64]
 
@@ -168,6 +173,11 @@ class World:
         config = config or SdhlConfig()
         veh = config.vehicle
         self.config = config
+        # The simulated human leader is the stochastic OVM of eq. 11 (HumanLeader samples that model only): the
+        # controller's own driver parameters when its model is that OVM (the paper's set-up), else Table 2's -- a
+        # controller with another leader model (fvdm, ou_fvdm: `--driver-params calibrated`) meets the same human
+        # as the paper's controller, so the grids compare controllers, not scenarios.
+        self.leader_model = simulated_human(config)
         self.profile = profile
         self.seed = int(seed)
         self.dt = veh.dt
@@ -181,7 +191,7 @@ class World:
 
         v0 = profile.initial_speed
         if leader_gap is None:
-            gap0 = ovm_equilibrium_gap(config.driver, v0)
+            gap0 = ovm_equilibrium_gap(self.leader_model, v0)
             if gap0 <= 0.0:
                 raise ConfigError(
                     "leader_gap",
@@ -202,7 +212,7 @@ class World:
         self._bg_a: list[float] = sampled.accel.tolist()
 
         self.leader = HumanLeader(
-            config.driver,
+            self.leader_model,
             self.dt,
             np.random.default_rng(self.seed),
             0.0,

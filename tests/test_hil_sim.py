@@ -471,3 +471,21 @@ def test_paper_grid_scenarios_build() -> None:
 def test_import_stays_light() -> None:
     code = "import sys, hil_sim; bad = {'matplotlib', 'scipy'} & set(sys.modules); assert not bad, bad"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_simulated_human_is_an_ovm_whatever_the_controller_predicts_with():
+    """A controller with another leader model (the shipped calibrated ou_fvdm) meets the same simulated human as
+    the paper's: the stochastic OVM of eq. 11, Table 2's when the controller's model is not that OVM."""
+    from hil_sim.world import simulated_human
+    from sdhl_runtime.config import DriverModel, load_driver_params
+
+    calibrated = load_driver_params("calibrated")
+    assert calibrated.driver.model != "paper"
+    assert simulated_human(calibrated) == DriverModel()
+    ovm = SdhlConfig().with_driver(v0=21.0)
+    assert simulated_human(ovm) == ovm.driver  # the paper's set-up: the controller's own OVM
+    from hil_sim.profiles import Scenario
+    from hil_sim.world import World
+
+    world = World.from_scenario(Scenario(1, 2.0, 3.0, duration=15.0), config=calibrated)
+    assert world.leader_model == DriverModel() and world.initial_leader_gap > 0
