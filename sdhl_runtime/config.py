@@ -355,7 +355,14 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
         raise ConfigError("--driver-params", f"{path} must hold a JSON object with a 'driver' object")
     config = dataclasses.replace(config, driver=driver_from_mapping(data["driver"], config.driver))
     # the risk term of the cost, when the file sets it (a missing key keeps the configuration's)
-    risk = {k: data[k] for k in ("risk", "cvar_alpha") if k in data}
+    weights = data.get("weights", {})
+    if not isinstance(weights, Mapping):
+        raise ConfigError("weights", "must be a JSON object of cost weights")
+    unknown = sorted(set(weights) - {"Q", "R", "e", "M"})
+    if unknown:
+        raise ConfigError(f"weights.{unknown[0]}", "unknown field; valid fields: Q, R, e, M")
+    risk = {**{k: (tuple(v) if k == "Q" and isinstance(v, list) else v) for k, v in weights.items()},
+            **{k: data[k] for k in ("risk", "cvar_alpha") if k in data}}
     if risk:
         config = dataclasses.replace(config, weights=dataclasses.replace(config.weights, **risk))
     if "limits" in data:

@@ -160,3 +160,19 @@ def test_params_file_sets_model_branching_and_cvar_risk(tmp_path):
     bad.write_text(json.dumps({"driver": {"model": "idm"}}))
     out = sdhl("solve", "--state", str(state), "--driver-params", str(bad), "--json")
     assert out.returncode == 2 and "driver.model" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_params_file_sets_cost_weights_and_refuses_unknown_ones(tmp_path):
+    from sdhl_runtime.config import load_driver_params
+    from sdhl_runtime.errors import ConfigError
+
+    p = tmp_path / "w.json"
+    p.write_text(json.dumps({"driver": {}, "weights": {"e": 3.0, "M": 300.0, "Q": [15, 10, 30, 10, 1]}}))
+    w = load_driver_params(p).weights
+    assert (w.e, w.M, w.Q[2], w.R) == (3.0, 300.0, 30, 2.0)
+    p.write_text(json.dumps({"driver": {}, "weights": {"q": 1}}))
+    with pytest.raises(ConfigError, match="weights.q"):
+        load_driver_params(p)
+    p.write_text(json.dumps({"driver": {}, "weights": {"e": float("nan")}}))
+    with pytest.raises(ConfigError, match="weights.e"):
+        load_driver_params(p)
