@@ -57,7 +57,7 @@ from sdhl_runtime.driver_model import interval_edges
 from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import MAX_ABS_ACCEL, MAX_GAP, MAX_SPEED, ControllerInput
 
-from .state_stream import PLAN_LENGTH, follower_input, run_closed_loop
+from .state_stream import PLAN_LENGTH, run_closed_loop, run_world
 
 FORMAT_VERSION = 1
 DEFAULT_OUT = Path("build") / "corpus"
@@ -357,23 +357,6 @@ def _loop_controllers(controller: str, build_dir: str, n: int) -> list[Any]:
     return have[:n]
 
 
-def _world_loop(world: Any, controllers: Sequence[Any], record: Callable[[ControllerInput], None]) -> None:
-    """:func:`hil_sim.state_stream.run_closed_loop` on a given world (same order, same plan hand-over)."""
-    nf = world.n_followers
-    plans: list[tuple[float, ...]] = [()] * (nf + 1)
-    while not world.done:
-        commands: dict[int, float] = {}
-        new_plans: list[tuple[float, ...]] = [()] * (nf + 1)
-        for k in range(1, nf + 1):
-            s = follower_input(world, k, plans[k - 1] if k >= 2 else ())
-            record(s)
-            r = controllers[k - 1].step(s)
-            commands[k] = r.u0
-            new_plans[k] = tuple(float(u) for u in r.U[1:1 + PLAN_LENGTH])
-        plans = new_plans
-        world.step(commands)
-
-
 def _run_job(job: Mapping[str, Any]) -> _Block:
     """One closed-loop run of a stream source, recorded (a worker's entry point)."""
     kind = job["kind"]
@@ -398,7 +381,7 @@ def _run_job(job: Mapping[str, Any]) -> _Block:
         # The leader is the recorded human follower, replayed exactly (World.use_recorded_leader); its broadcast
         # acceleration is clipped to the range a controller input accepts.
         world.use_recorded_leader(v_l, [min(max(float(a), -MAX_ABS_ACCEL), MAX_ABS_ACCEL) for a in a_l], gap)
-        _world_loop(world, _loop_controllers(job["controller"], build_dir, nf), states.append)
+        run_world(world, _loop_controllers(job["controller"], build_dir, nf), states.append)
     elif kind == "replay":
         from .evaluate import Cell
         from .world import World
@@ -408,7 +391,7 @@ def _run_job(job: Mapping[str, Any]) -> _Block:
         settle = job["settle"]
         duration = cell.natural_duration(settle)
         world = World(cell.profile(duration, settle), nf, config=config, seed=job["seed"], duration=duration)
-        _world_loop(world, _loop_controllers(job["controller"], build_dir, nf), states.append)
+        run_world(world, _loop_controllers(job["controller"], build_dir, nf), states.append)
     elif kind == "fault":
         from .faults import schedule_from_mapping
         from .profiles import Scenario

@@ -112,25 +112,36 @@ def run_closed_loop(scenario: Scenario, controllers: Sequence[StepController],
     previous step (a broadcast frame is one period old when it is used).
     """
     world = World.from_scenario(scenario, config=config)
-    nf = world.n_followers
-    if len(controllers) != nf:
-        raise ValueError(f"need one controller per follower: {nf}, got {len(controllers)}")
-    plans: list[tuple[float, ...]] = [()] * (nf + 1)  # plans[k]: follower k's last U, shifted to now
+    if len(controllers) != world.n_followers:
+        raise ValueError(f"need one controller per follower: {world.n_followers}, got {len(controllers)}")
     states: list[ControllerInput] = []
+
+    def record(s: ControllerInput) -> None:
+        states.append(s)
+        if on_state is not None:
+            on_state(s)
+
+    run_world(world, controllers, record)
+    return states
+
+
+def run_world(world: World, controllers: Sequence[StepController],
+              record: Callable[[ControllerInput], None]) -> None:
+    """Step ``world`` to its end with ``controllers[k - 1]`` driving follower k (the loop of
+    :func:`run_closed_loop`, on a world built by the caller, e.g. one with a recorded leader)."""
+    nf = world.n_followers
+    plans: list[tuple[float, ...]] = [()] * (nf + 1)  # plans[k]: follower k's last U, shifted to now
     while not world.done:
         commands: dict[int, float] = {}
         new_plans: list[tuple[float, ...]] = [()] * (nf + 1)
         for k in range(1, nf + 1):
             s = follower_input(world, k, plans[k - 1] if k >= 2 else ())
-            states.append(s)
-            if on_state is not None:
-                on_state(s)
+            record(s)
             r = controllers[k - 1].step(s)
             commands[k] = r.u0
             new_plans[k] = tuple(float(u) for u in r.U[1:1 + PLAN_LENGTH])
         plans = new_plans
         world.step(commands)
-    return states
 
 
 def record_stream(make_controller: Callable[[], StepController], scenarios: Sequence[Scenario] | None = None,
