@@ -474,17 +474,7 @@ def draw_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, A
     # trajectories of the representative cells (paper grid) or of the first two replay cells
     reps = [c for c in cells if (c["case"], c["accel"], c["range"]) in
             ((1, 2.0, 2.0), (2, -6.0, 5.0))] or cells[:2]
-    for c in reps:
-        series = {ctrl: {**details[(c["cell"], ctrl)]["series"], "seed": details[(c["cell"], ctrl)]["seed"]}
-                  for ctrl in ("sdhl", "baseline") if (c["cell"], ctrl) in details}
-        if series:
-            figures.append(fig_trajectories(series, c["label"], settle, out / f"fig_trajectories_{c['cell']}.png"))
-    tree_rec = next((r for r in details.values() if "tree" in r), None)
-    if tree_rec is not None:
-        tree = tree_rec["tree"]
-        label = cell_label({k: tree_rec.get(k) for k in ("case", "accel", "range", "pair", "window")})
-        figures.append(fig_tree(tree, f"SDHL scenario tree of follower 1 at t = {tree['t']:.1f} s, {label}, "
-                                      f"seed {tree_rec['seed']}", out / "fig_tree.png"))
+    figures += _trajectory_and_tree_figures(details, reps, settle, out, with_seed=True)
     figures.append(fig_grid_bars(doc, [("accel_range.f1", "F1"), ("accel_range.f2", "F2")],
                                  "acceleration range (m/s²)", "Follower acceleration range",
                                  out / "fig_accel_range.png"))
@@ -560,12 +550,11 @@ def fig_human_paired(doc: dict[str, Any], path: Path) -> Path:
     return _save(fig, path)
 
 
-def draw_human_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]], out: Path,
-                       cells: list[dict[str, Any]], settle: float) -> list[Path]:
-    """Trajectories of the first two windows, the tree, the paired scatter, the headline (bars over a hundred
-    windows would not be readable)."""
+def _trajectory_and_tree_figures(details: dict[tuple[str, str], dict[str, Any]], cells: list[dict[str, Any]],
+                                 settle: float, out: Path, with_seed: bool) -> list[Path]:
+    """Both controllers' trajectories in each of ``cells``, and the first recorded scenario tree."""
     figures: list[Path] = []
-    for c in cells[:2]:
+    for c in cells:
         series = {ctrl: {**details[(c["cell"], ctrl)]["series"], "seed": details[(c["cell"], ctrl)]["seed"]}
                   for ctrl in ("sdhl", "baseline") if (c["cell"], ctrl) in details}
         if series:
@@ -574,8 +563,17 @@ def draw_human_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[
     if tree_rec is not None:
         tree = tree_rec["tree"]
         label = cell_label({k: tree_rec.get(k) for k in ("case", "accel", "range", "pair", "window")})
-        figures.append(fig_tree(tree, f"SDHL scenario tree of follower 1 at t = {tree['t']:.1f} s, {label}",
+        seed = f", seed {tree_rec['seed']}" if with_seed else ""
+        figures.append(fig_tree(tree, f"SDHL scenario tree of follower 1 at t = {tree['t']:.1f} s, {label}{seed}",
                                 out / "fig_tree.png"))
+    return figures
+
+
+def draw_human_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]], out: Path,
+                       cells: list[dict[str, Any]], settle: float) -> list[Path]:
+    """Trajectories of the first two windows, the tree, the paired scatter, the headline (bars over a hundred
+    windows would not be readable)."""
+    figures = _trajectory_and_tree_figures(details, cells[:2], settle, out, with_seed=False)
     if doc["runs"]:
         figures.append(fig_human_paired(doc, out / "fig_human_paired.png"))
     if doc["headline"]:
