@@ -20,6 +20,11 @@ class ConfigError(SdhlError):
         self.problem = problem
         super().__init__(f"{field}: {problem}")
 
+    # Rebuilt from its own fields when unpickled: an error raised in a worker process (sdhl evaluate, the
+    # calibration pool) reaches the parent as itself, with its one-line message, not as a broken pool.
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        return type(self), (self.field, self.problem)
+
 
 class FrameError(SdhlError):
     """A CAN frame was rejected; ``reason`` is one of the counted rejection reasons."""
@@ -28,6 +33,9 @@ class FrameError(SdhlError):
         self.reason = reason
         self.detail = detail
         super().__init__(f"{reason}: {detail}" if detail else reason)
+
+    def __reduce__(self) -> tuple[type, tuple[str, str]]:
+        return type(self), (self.reason, self.detail)
 
 
 class SolverError(SdhlError):

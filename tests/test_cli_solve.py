@@ -176,3 +176,27 @@ def test_params_file_sets_cost_weights_and_refuses_unknown_ones(tmp_path):
     p.write_text(json.dumps({"driver": {}, "weights": {"e": float("nan")}}))
     with pytest.raises(ConfigError, match="weights.e"):
         load_driver_params(p)
+
+
+def test_errors_survive_a_process_boundary():
+    """An error raised in a worker (sdhl evaluate's pool) reaches the parent as itself, message and fields intact
+    (before, unpickling ConfigError failed and the pool reported only that it was broken)."""
+    import pickle
+
+    from sdhl_runtime.errors import ConfigError, FrameError, InternalError, SolverError
+
+    for err in (ConfigError("initial_speed", "no equilibrium"), FrameError("bad_crc", "0x1a2"), FrameError("stale"),
+                SolverError("library missing"), InternalError("gcc failed")):
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is type(err) and str(back) == str(err) and vars(back) == vars(err)
+
+
+def test_evaluate_names_a_workers_bad_input_in_one_line(tmp_path):
+    """A driver model with no equilibrium at the grid's cruise speed: the one line names the field and the cause."""
+    params = tmp_path / "p.json"
+    params.write_text(json.dumps({"driver": {"v0": 12.0}}))
+    out = sdhl("evaluate", "--grid", "paper", "--seeds", "1", "--cells", "case1_a2_r2", "--driver-params", str(params),
+               "--build-dir", str(tmp_path / "b"), "--out", str(tmp_path / "ev"), "--no-progress", "--no-figures")
+    assert out.returncode != 0
+    last = out.stderr.strip().splitlines()[-1]
+    assert "ConfigError: initial_speed" in last and "BrokenProcessPool" not in out.stderr
