@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from can_dbc import Mode
 from sdhl_runtime.config import SdhlConfig, spec_hash
 from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import ControllerInput
@@ -397,29 +398,26 @@ class LeaderPredictions:
     """The leader model's online 1 s-ahead prediction, as follower 1's compiled tree represents it after each of
     its steps (:func:`hil_sim.metrics.tree_prediction`), scored against what the (recorded) leader did 1 s later.
 
-    Wraps the public ``step`` of follower 1's controller: after every successful step it reads ``tree()`` (at most
-    ``8 n_max`` doubles) and keeps five numbers. Follower 1's tree is the leader's: the driver model sees only the
-    leader's state, so every follower's tree predicts the same leader.
+    Called once per SIL step (``SilOptions.on_step``), after the nodes stepped and outside their timed call: when
+    follower 1's node solved the SMPC this step, it reads that step's ``tree()`` (at most ``8 n_max`` doubles) and
+    keeps five numbers. Follower 1's tree is the leader's: the driver model sees only the leader's state, so every
+    follower's tree predicts the same leader.
     """
 
-    def __init__(self, sil: Any, horizon_s: float = PREDICTION_HORIZON_S) -> None:
-        self.dt = sil.config.vehicle.dt
+    def __init__(self, dt: float, horizon_s: float = PREDICTION_HORIZON_S) -> None:
+        self.dt = dt
         self.steps = round(horizon_s / self.dt)
         self.horizon_s = horizon_s
         self.rows: list[tuple[int, float, float, float, float, int]] = []
-        ctrl = sil.nodes[0].controller
-        real = ctrl.step
-        world = sil.world
 
-        def step(state: ControllerInput) -> Any:
-            result = real(state)
-            if result.ok:
-                pred = tree_prediction(ctrl.tree(), self.steps, self.dt, state.v_leader + state.leader_range_rate,
-                                       state.a_leader)
-                self.rows.append((world.step_index, *pred))
-            return result
-
-        ctrl.step = step
+    def observe(self, n: int, sil: Any) -> None:
+        node = sil.nodes[0]
+        result, state = node.last_result, node.last_input
+        if node.mode != Mode.SDHL or result is None or not result.ok or state is None:
+            return  # no SMPC step applied this period (ACC, STOP, a failed or discarded solve)
+        pred = tree_prediction(node.controller.tree(), self.steps, self.dt,
+                               state.v_leader + state.leader_range_rate, state.a_leader)
+        self.rows.append((n, *pred))
 
     def scores(self, traj: Any, t_start: float, controller: str) -> dict[str, Any]:
         """``{"nll_1s", "coverage50_1s", "coverage90_1s"}`` (each ``{"v_leader", "radar_gap"}``; None for the
@@ -474,17 +472,25 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
     digest = check_solver(settings.config.with_controller(spec.controller), build_dir,
                           settings.solver_digest(spec.controller))
     captured: dict[str, Any] = {}
-    on_step: Callable[[int, Any], None] | None = None
+    hooks: list[Callable[[int, Any], None]] = []  # called after each SIL step: the world is at step n + 1
     if settings._records_tree(spec):
         n_tree = round(settings.tree_time / settings.config.vehicle.dt)
 
-        def on_step(n: int, sil: Any) -> None:
-            # called after the world stepped: the world is at step n + 1
+        def capture_tree_input(n: int, sil: Any) -> None:
             if n + 1 == n_tree:
                 captured["input"] = follower_input(sil.world, 1)
                 captured["t"] = sil.world.t
 
+        hooks.append(capture_tree_input)
     human = cell.case == "human"
+    predictions = LeaderPredictions(settings.config.vehicle.dt) if human else None
+    if predictions is not None:
+        hooks.append(predictions.observe)
+
+    def on_step(n: int, sil: Any) -> None:
+        for hook in hooks:
+            hook(n, sil)
+
     sil_kwargs: dict[str, Any] = {"safety": settings.safety,
                                   "world_hook": _recorded_leader_hook(cell, settings.settle) if human else None}
     if human:  # the world places the followers from the leader: start it at the first recorded gap
@@ -493,9 +499,8 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
         sil_kwargs.update(cell.sil_extras(spec.seed, settings.settle, duration, settings.config))
     options = SilOptions(profile=profile, n_followers=settings.n_followers, controller=spec.controller,
                          seed=spec.seed, duration=duration, config=settings.config, build_dir=build_dir,
-                         metrics_t_start=settings.settle, on_step=on_step, **sil_kwargs)
+                         metrics_t_start=settings.settle, on_step=on_step if hooks else None, **sil_kwargs)
     sil = SilRun(options)
-    predictions = LeaderPredictions(sil) if human else None
     result = sil.run()
     if result.partial:
         raise RunInterrupted(f"run {spec.id} stopped at step {result.metrics.get('steps')}")
