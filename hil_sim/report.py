@@ -18,7 +18,7 @@ Figures:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -581,15 +581,23 @@ def draw_human_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[
     return figures
 
 
+def _check_table(L: list[str], chk: dict[str, Any]) -> Callable[[str, Callable[[dict[str, Any]], str]], None]:
+    """Start a check | SDHL | baseline table in ``L``; the returned ``row(name, fn)`` adds a row, ``fn`` applied to
+    each controller's checks ('–' where a controller has none)."""
+    L += ["| check | SDHL | baseline |", "|---|---|---|"]
+    s, b = chk.get("sdhl", {}), chk.get("baseline", {})
+
+    def row(name: str, fn: Callable[[dict[str, Any]], str]) -> None:
+        L.append(f"| {name} | {fn(s) if s else '–'} | {fn(b) if b else '–'} |")
+
+    return row
+
+
 def _human_lines(doc: dict[str, Any]) -> list[str]:
     """The human grid's own section: safety counts and the leader model's online prediction quality."""
     chk = doc["checks"]
-    L = ["## Human grid: safety and prediction", "",
-         "| check | SDHL | baseline |", "|---|---|---|"]
-    s, b = chk.get("sdhl", {}), chk.get("baseline", {})
-
-    def row(name: str, fn: Any) -> None:
-        L.append(f"| {name} | {fn(s) if s else '–'} | {fn(b) if b else '–'} |")
+    L = ["## Human grid: safety and prediction", ""]
+    row = _check_table(L, chk)
 
     row("windows with a follower collision", lambda c: f"{c['runs_with_collision']} of {c['runs']}")
     row("solver failures (steps; windows with any)",
@@ -604,7 +612,7 @@ def _human_lines(doc: dict[str, Any]) -> list[str]:
           "docs/evaluation.md), scored against the recorded leader 1 s later; step-weighted over windows. The "
           "baseline's one-branch tree is a point: only its RMSE is scored.", "",
           "| score | SDHL speed | SDHL gap | baseline speed | baseline gap |", "|---|---|---|---|---|"]
-    ps, pb = s.get("prediction") or {}, b.get("prediction") or {}
+    ps, pb = chk.get("sdhl", {}).get("prediction") or {}, chk.get("baseline", {}).get("prediction") or {}
 
     def cell(p: dict[str, Any], score: str, var: str) -> str:
         v = (p.get(score) or {}).get(var)
@@ -677,12 +685,8 @@ def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: d
 
     if human:
         L += _human_lines(doc)
-    L += ["## Safety and the paper's qualitative claims", "",
-          "| check | SDHL | baseline |", "|---|---|---|"]
-    s, b = chk.get("sdhl", {}), chk.get("baseline", {})
-
-    def row(name: str, fn: Any) -> None:
-        L.append(f"| {name} | {fn(s) if s else '–'} | {fn(b) if b else '–'} |")
+    L += ["## Safety and the paper's qualitative claims", ""]
+    row = _check_table(L, chk)
 
     row("runs with a follower collision (whole run)", lambda c: f"{c['runs_with_collision']} of {c['runs']}")
     row("lowest min P_s over all runs (paper: always > 0.5)",
