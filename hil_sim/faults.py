@@ -8,19 +8,25 @@ Frame and sensor faults pick their messages by DBC name pattern (``fnmatch``: ``
 Where each class acts (the simulator reaches the controllers only through these, never through their state):
 
 * frame faults -- ``drop``, ``burst``, ``delay`` (with ``jitter``), ``duplicate``, ``replay``, ``corrupt``,
-  ``spoof``, ``stuck`` -- act on frames between a sender and the bus: the vehicles' frames, and the frames
-  each node sends (so a predecessor's ``VehiclePlan`` or a command can be attacked too). The SIL is lock-step
-  per period, so a delay is in (whole or fractional) periods: a frame sent at ``t`` with delay ``d`` arrives at
-  ``t + d * dt`` and is delivered at the start of the first step at or after that time, before that step's own
-  frames. A ``spoof`` or ``stuck`` frame carries a valid E2E CRC and the counter the genuine frame would have
-  carried: the attacker knows the scheme and tracks the counter.
+  ``spoof``, ``stuck`` -- act on frames between a sender and the bus: the vehicles' frames
+  (:meth:`FaultInjector.transmit`), and the frames each node sends, through the :class:`FaultyBus` (a
+  ``can.BusABC``) its runner is given (so a predecessor's ``VehiclePlan`` or a command can be attacked too). The
+  SIL is lock-step per period, so a delay is in (whole or fractional) periods: a frame sent at ``t`` with delay
+  ``d`` arrives at ``t + d * dt`` and is delivered at the start of the first step at or after that time, before
+  that step's own frames. A ``spoof`` or ``stuck`` frame carries a valid E2E CRC and the counter the genuine
+  frame would have carried: the attacker knows the scheme and tracks the counter.
 * sensor faults -- ``noise``, ``bias`` -- act on the vehicle's sensor values before encoding, so every message
   that carries a sensor value (the speed in ``EgoSensors_k`` and ``VehicleState_k``) carries the same fault.
 * plant fault -- ``actuator_lag`` -- the simulated followers' true lag ``tau_a`` differs from the controller's.
 * solver faults -- ``solver_timeout`` (a step that takes ``duration_ms``), ``solver_nonfinite`` (NaN output) --
-  wrap the compiled call of a chosen follower's controller. A timeout is *reported* by default: the node's
-  injected clock advances by ``duration_ms`` during the call, so the run stays reproducible on a loaded machine;
-  ``how = "sleep"`` stalls for real (the lock-step runner then counts deadline misses too).
+  act in a :class:`FaultyController`, the chosen follower's controller wrapped (its public interface, delegated),
+  which its node is built with. A timeout is *reported* by default: the node is built with a
+  :class:`SkewedClock` that the wrapper advances by ``duration_ms`` during the step, so the run stays reproducible
+  on a loaded machine; ``how = "sleep"`` stalls for real (the node's wall clock sees it; the lock-step runner,
+  which checks CPU time, does not).
+
+The SIL builds every node through these seams (:meth:`FaultInjector.node_clock`, :meth:`~FaultInjector.controller`,
+:meth:`~FaultInjector.bus`); nothing of the runtime is patched.
 
 Randomness is seeded: fault ``i`` of a schedule draws from ``numpy.random.default_rng([schedule.seed, run_seed,
 i])``, so a run is reproducible and adding a fault does not change the draws of the others.
@@ -53,6 +59,7 @@ import numpy as np
 
 import can_dbc
 from sdhl_runtime.errors import ConfigError
+from sdhl_runtime.solver import StepResult
 
 FRAME_CLASSES = ("drop", "burst", "delay", "duplicate", "replay", "corrupt", "spoof", "stuck")
 SENSOR_CLASSES = ("noise", "bias")
@@ -456,7 +463,11 @@ def listeners(spec: FaultSpec, n_followers: int) -> tuple[int, ...]:
 
 
 class FaultInjector:
-    """Applies one schedule to one :class:`~hil_sim.sil.SilRun` (see :meth:`attach`); seeded by the run's seed."""
+    """Applies one schedule to one :class:`~hil_sim.sil.SilRun`, seeded by the run's seed.
+
+    The run passes its vehicles' frames through :meth:`transmit` and their sensor values through :meth:`sensors`,
+    calls :meth:`before_step` at the start of every step, and builds each node with :meth:`node_clock`,
+    :meth:`controller` and a runner on :meth:`bus`."""
 
     def __init__(self, schedule: FaultSchedule, *, dt: float, n_followers: int, seed: int = 0) -> None:
         self.schedule = schedule
@@ -481,26 +492,35 @@ class FaultInjector:
         self._history_len = int(math.ceil(max_age / dt)) + 2 if max_age else 0
         self._history: dict[int, deque[tuple[float, can.Message]]] = {}
         self._names: dict[int, str | None] = {}
-        self._run: Any = None
         self._original_tau: dict[int, float] = {}
+        self._clocks: dict[int, SkewedClock] = {}
+        self.sleep: Callable[[float], None] = time.sleep  # a solver_timeout with how = "sleep" stalls through this
         self.t = 0.0
 
-    # -- wiring -----------------------------------------------------------------------------------------------
+    # -- wiring: the public seams a SilRun builds each node with ------------------------------------------------
 
-    def attach(self, run: Any) -> None:
-        """Wire into a SilRun: node buses (frame faults on what nodes send) and solver wrappers."""
-        self._run = run
-        for runner in run.runners:
-            runner.bus = _FaultyBus(runner.bus, self)
-        for k, follower in enumerate(run.world.followers, start=1):
-            self._original_tau[k] = follower.tau_a
-        by_follower: dict[int, list[int]] = {}
-        for i, f in enumerate(self.faults):
-            if f.kind in SOLVER_CLASSES:
-                for k in f.followers:
-                    by_follower.setdefault(k, []).append(i)
-        for k, indices in by_follower.items():
-            self._wrap_solver(run.nodes[k - 1], indices)
+    def node_clock(self, k: int, clock: Callable[[], int]) -> "SkewedClock":
+        """The clock to build follower ``k``'s node with (``ControllerNode(cpu_clock=...)``): ``clock`` plus the
+        solve time a ``report`` timeout says it took. Call once per node, before :meth:`controller`."""
+        skewed = SkewedClock(clock)
+        self._clocks[k] = skewed
+        return skewed
+
+    def controller(self, k: int, inner: Any) -> Any:
+        """Follower ``k``'s controller: ``inner`` itself, or, when the schedule has solver faults for ``k``, a
+        :class:`FaultyController` around it that advances the node's clock from :meth:`node_clock`."""
+        indices = [i for i, f in enumerate(self.faults) if f.kind in SOLVER_CLASSES and k in f.followers]
+        if not indices:
+            return inner
+        clock = self._clocks.get(k)
+        if clock is None:
+            raise ValueError(f"FaultInjector.controller({k}): call node_clock({k}, ...) first, so that a reported "
+                             "timeout reaches the node's clock")
+        return FaultyController(inner, self, indices, clock)
+
+    def bus(self, bus: can.BusABC) -> "FaultyBus":
+        """``bus`` with the frame faults applied to what is sent on it (a node's bus: its commands and plans)."""
+        return FaultyBus(bus, self)
 
     def _name(self, frame_id: int) -> str | None:
         if frame_id not in self._names:
@@ -523,6 +543,10 @@ class FaultInjector:
             self.onset[i] = round(t, 6)
         self.counts[i][what] += n
 
+    def note(self, i: int, what: str) -> None:
+        """Fault ``i`` altered something now (the seams outside the frame path say so: a slowed or broken solve)."""
+        self._mark(i, self.t, what)
+
     # -- per step ---------------------------------------------------------------------------------------------
 
     def before_step(self, n: int, t: float, run: Any) -> None:
@@ -536,6 +560,7 @@ class FaultInjector:
                 continue
             for k in f.followers:
                 follower = run.world.followers[k - 1]
+                self._original_tau.setdefault(k, follower.tau_a)  # first seen before any fault changed it
                 if f.active(t):
                     if follower.tau_a != f.params["tau_a"]:
                         self._mark(i, t, "plant_lag_set")
@@ -709,38 +734,10 @@ class FaultInjector:
 
     # -- solver faults ----------------------------------------------------------------------------------------
 
-    def _wrap_solver(self, node: Any, indices: list[int]) -> None:
-        controller = node.controller
-        real = controller._step  # noqa: SLF001 - the one compiled call is the injection point (issue 7)
-        clock = node.cpu_clock
-        extra = [0]  # ns the node's clock is ahead of the real one: reported solve time over budget
-        node.cpu_clock = lambda: clock() + extra[0]
-
-        def step(*args: Any) -> int:
-            active = [i for i in indices if self.faults[i].active(self.t)
-                      and self._rngs[i].random() < self.faults[i].params["p"]]
-            for i in active:
-                if self.faults[i].kind == "solver_timeout":
-                    p = self.faults[i].params
-                    if p["how"] == "sleep":
-                        time.sleep(p["duration_ms"] / 1000.0)
-                    else:
-                        extra[0] += round(p["duration_ms"] * 1e6)
-                    self._mark(i, self.t, "slow_solves")
-            code = real(*args)
-            for i in active:
-                if self.faults[i].kind == "solver_nonfinite":
-                    where = self.faults[i].params["where"]
-                    U = controller._U  # noqa: SLF001
-                    lo = 1 if where == "plan" else 0
-                    hi = 1 if where == "u0" else len(U)
-                    for j in range(lo, hi):
-                        U[j] = math.nan
-                    code = 0  # the solver claims success: the runtime must notice the output itself
-                    self._mark(i, self.t, "nonfinite_solves")
-            return code
-
-        controller._step = step  # noqa: SLF001
+    def solver_faults(self, indices: Sequence[int]) -> list[int]:
+        """Which of the solver faults ``indices`` act on the step being made now (one draw per fault and step)."""
+        return [i for i in indices if self.faults[i].active(self.t)
+                and self._rngs[i].random() < self.faults[i].params["p"]]
 
     # -- the outcome ------------------------------------------------------------------------------------------
 
@@ -773,15 +770,166 @@ class FaultInjector:
         return out
 
 
-class _FaultyBus:
-    """A node's bus, with the frame faults applied to what the node sends (at the injector's current time)."""
+class SkewedClock:
+    """A monotonic ns clock ``base() + offset``; :meth:`advance` moves it ahead for good (time a step took as
+    far as its node can tell). The node is built with it (``ControllerNode(cpu_clock=...)``)."""
 
-    def __init__(self, bus: can.BusABC, injector: FaultInjector) -> None:
-        self._bus = bus
-        self._injector = injector
+    def __init__(self, base: Callable[[], int]) -> None:
+        self.base = base
+        self.offset_ns = 0
+
+    def __call__(self) -> int:
+        return self.base() + self.offset_ns
+
+    def advance(self, ns: int) -> None:
+        self.offset_ns += ns
+
+
+def _nonfinite(result: StepResult, where: str) -> StepResult:
+    """``result`` with NaN in its inputs (``where``: all, u0 or the plan after u0) and an ``ok`` status: a solver
+    that claims success. The node must notice the output itself."""
+    U = list(result.U)
+    lo = 1 if where == "plan" else 0
+    hi = 1 if where == "u0" else len(U)
+    for j in range(lo, hi):
+        U[j] = math.nan
+    return dataclasses.replace(result, u0=U[0], U=tuple(U), status="ok")
+
+
+class FaultyController:
+    """A follower's controller with its solver faults (``solver_timeout``, ``solver_nonfinite``) injected.
+
+    It has the public interface of :class:`sdhl_runtime.solver.Controller` and delegates every call to ``inner``;
+    :meth:`step` draws the faults active at the injector's time and
+
+    * ``solver_timeout``: before the solve, advances the node's clock by ``duration_ms`` (``how = "report"``, the
+      node measures a slow solve: reproducible on a loaded machine) or sleeps that long (``how = "sleep"``);
+    * ``solver_nonfinite``: after the solve, returns its result with NaN inputs and an ``ok`` status.
+
+    The node is built with it (``ControllerNode(controller=...)``) and with the same ``clock``.
+    """
+
+    def __init__(self, inner: Any, injector: FaultInjector, indices: Sequence[int], clock: SkewedClock) -> None:
+        self.inner = inner
+        self.injector = injector
+        self.indices = tuple(indices)
+        self.clock = clock
+
+    # the Controller's attributes, as the inner controller has them
+    @property
+    def config(self) -> Any:
+        return self.inner.config
+
+    @property
+    def build_dir(self) -> Path:
+        return self.inner.build_dir
+
+    @property
+    def fallback(self) -> Any:
+        return self.inner.fallback
+
+    @property
+    def manifest(self) -> dict[str, Any]:
+        return self.inner.manifest
+
+    @property
+    def horizon(self) -> int:
+        return self.inner.horizon
+
+    @property
+    def n_max(self) -> int:
+        return self.inner.n_max
+
+    @property
+    def a_min(self) -> float:
+        return self.inner.a_min
+
+    @property
+    def a_max(self) -> float:
+        return self.inner.a_max
+
+    def step(self, s: Any) -> StepResult:
+        inj = self.injector
+        active = inj.solver_faults(self.indices)
+        for i in active:
+            f = inj.faults[i]
+            if f.kind == "solver_timeout":
+                if f.params["how"] == "sleep":
+                    inj.sleep(f.params["duration_ms"] / 1000.0)
+                else:
+                    self.clock.advance(round(f.params["duration_ms"] * 1e6))
+                inj.note(i, "slow_solves")
+        result = self.inner.step(s)
+        for i in active:
+            f = inj.faults[i]
+            if f.kind == "solver_nonfinite":
+                result = _nonfinite(result, f.params["where"])
+                inj.note(i, "nonfinite_solves")
+        return result
+
+    def tree(self) -> dict[str, list[float]]:
+        return self.inner.tree()
+
+    def condensed(self) -> Any:
+        return self.inner.condensed()
+
+    def hinge_rows(self) -> Any:
+        return self.inner.hinge_rows()
+
+    def set_ipm_iter_cap(self, cap: int) -> None:
+        self.inner.set_ipm_iter_cap(cap)
+
+    def solve_backup(self) -> Any:
+        return self.inner.solve_backup()
+
+    def discretise(self, mean: float, std: float) -> tuple[list[float], list[float]]:
+        return self.inner.discretise(mean, std)
+
+
+class FaultyBus(can.BusABC):
+    """A bus that applies the injector's frame faults to every frame sent on it, at the injector's current time
+    (:meth:`FaultInjector.transmit`: dropped, held back, duplicated, replayed, corrupted, spoofed, frozen), and
+    receives from the wrapped bus unchanged.
+
+    A :class:`can.BusABC` in its own right: its own receive filters (``can_filters``) and periodic tasks (they send
+    through the faults), :meth:`shutdown` shuts the wrapped bus down too. A frame the faults hold back is sent on
+    the wrapped bus when it is due, with the ``timeout`` of the call that sent it.
+    """
+
+    def __init__(self, bus: can.BusABC, injector: FaultInjector, can_filters: Any = None, **kwargs: object) -> None:
+        self.bus = bus
+        self.injector = injector
+        self.channel_info = f"faults on {bus.channel_info}"
+        self._can_protocol = bus.protocol
+        super().__init__(channel=getattr(bus, "channel", None), can_filters=can_filters, **kwargs)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._injector.transmit(self._injector.t, (msg,), self._bus.send)
+        if self._is_shutdown:
+            raise can.CanOperationError(f"{self.channel_info}: the bus is shut down")
+        bus = self.bus
+        self.injector.transmit(self.injector.t, (msg,), bus.send if timeout is None else
+                               lambda m: bus.send(m, timeout))
 
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._bus, name)
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        # the wrapped bus applied its own filters; BusABC.recv applies this bus's on top (not filtered yet)
+        return self.bus.recv(timeout), False
+
+    @property
+    def state(self) -> can.BusState:
+        return self.bus.state
+
+    @state.setter
+    def state(self, new_state: can.BusState) -> None:
+        self.bus.state = new_state
+
+    def flush_tx_buffer(self) -> None:
+        self.bus.flush_tx_buffer()
+
+    def fileno(self) -> int:
+        return self.bus.fileno()
+
+    def shutdown(self) -> None:
+        if self._is_shutdown:
+            return
+        super().shutdown()  # stops this bus's periodic tasks first: they send through the wrapped bus
+        self.bus.shutdown()

@@ -11,11 +11,13 @@ Each step ``n`` (time ``t = n * dt``):
 4. every frame on the bus is written to a candump ``.log`` stamped with simulated time.
 
 The simulator reaches the controllers only through these frames. Lock-step is the default; ``realtime``
-paces the loop by absolute monotonic deadlines. Sensor values beyond a signal's DBC range saturate there
-(a radar's maximum range, say), as a real sensor does.
+paces the loop by absolute monotonic deadlines. The nodes' clock and the lock-step runners' CPU clock are
+injected (``SilOptions.node_clock``, ``runner_cpu_clock``), so the timing logic is tested without timing anything.
+Sensor values beyond a signal's DBC range saturate there (a radar's maximum range, say), as a real sensor does.
 
 Faults (``SilOptions.faults``, a :class:`hil_sim.faults.FaultSchedule`) act between the senders and the bus, on the
-sensor values, on the plant's actuator lag and on a node's compiled solver call; what the nodes reveal of them
+sensor values, on the plant's actuator lag and on a node's controller (each node is built with the injector's
+bus, controller wrapper and clock: nothing is patched); what the nodes reveal of them
 (rejections, fault flags, mode changes, lost frames, actuator alarms) is recorded as *evidence* per step, and
 ``metrics["faults"]`` gives each fault's detection latency. Every ``AccelCommand`` on the bus is checked against
 the command bounds (``commands_out_of_bounds``): ``[a_emergency, a_max]`` for a command the node's safety layer
@@ -114,8 +116,8 @@ class SilOptions:
     out: Path | None = None
     leader_gap: float | None = None
     metrics_t_start: float = 0.0
-    # hooks for fault injection: a frame filter between the vehicles and the bus, per-node solver wrappers,
-    # and a scheduled event list; see hil_sim.faults (issue 7)
+    # hooks for tests and ad-hoc faults: a frame filter between the vehicles and the bus, and a per-step callback
+    # (a fault schedule is ``faults`` below; see hil_sim.faults)
     frame_filter: Callable[[float, can.Message], Iterable[can.Message]] | None = None
     on_step: Callable[[int, "SilRun"], None] | None = None
     faults: FaultSchedule | None = None  # applied by a hil_sim.faults.FaultInjector seeded with ``seed``
@@ -130,6 +132,11 @@ class SilOptions:
     safety: bool = True  # the nodes' safety layer (issue 13); False: the controllers' commands as they are
     # called once with the World before the first step (a scripted leader, a cut-in car: see hil_sim.hard)
     world_hook: Callable[[World], None] | None = None
+    # The clocks (monotonic ns), injected so that the timing logic is tested without timing anything:
+    # the nodes' (ControllerNode(cpu_clock=...): step and solve time, DEADLINE_MISS, the solve timeout),
+    node_clock: Callable[[], int] = time.perf_counter_ns
+    # and the lock-step runners' CPU clock (LockstepRunner(cpu_clock=...): the per-step budget check)
+    runner_cpu_clock: Callable[[], int] = time.thread_time_ns
 
     def __post_init__(self) -> None:
         if self.bus not in BUSES:
@@ -183,16 +190,26 @@ class SilRun:
         self.sim_bus = self._open()
         self.log_bus = self._open()
         shared = Controller(self.config, build_dir=o.build_dir)  # loads + checks the library once
+        self.injector: FaultInjector | None = None
+        if o.faults is not None:
+            self.injector = FaultInjector(o.faults, dt=self.config.vehicle.dt, n_followers=o.n_followers, seed=o.seed)
         self.nodes: list[ControllerNode] = []
         self.runners: list[LockstepRunner] = []
         timing = NodeTiming(period_ns=self.dt_ns, budget_ns=round(o.budget_ms * 1e6),
                             solve_timeout_ns=None if o.solve_timeout_ms is None else round(o.solve_timeout_ms * 1e6))
         for k in range(1, o.n_followers + 1):
-            ctrl = shared if k == 1 else Controller(self.config, build_dir=o.build_dir)
-            node = ControllerNode(k, controller=ctrl, timing=timing, plausibility=o.plausibility, safety=o.safety)
+            ctrl: Any = shared if k == 1 else Controller(self.config, build_dir=o.build_dir)
+            clock = o.node_clock
+            bus: can.BusABC = self._open()
+            if self.injector is not None:  # the faults' seams: the node's clock, its controller, its bus
+                clock = self.injector.node_clock(k, clock)
+                ctrl = self.injector.controller(k, ctrl)
+                bus = self._wrap(bus, self.injector.bus(bus))
+            node = ControllerNode(k, controller=ctrl, timing=timing, plausibility=o.plausibility, safety=o.safety,
+                                  cpu_clock=clock)
             self.nodes.append(node)
-            self.runners.append(LockstepRunner(node, self._open(), budget_ns=round(o.budget_ms * 1e6),
-                                               quiet_s=quiet))
+            self.runners.append(LockstepRunner(node, bus, budget_ns=round(o.budget_ms * 1e6), quiet_s=quiet,
+                                               cpu_clock=o.runner_cpu_clock))
         self._node_by_k = {n.k: n for n in self.nodes}
         if o.world_hook is not None:
             o.world_hook(self.world)
@@ -220,15 +237,16 @@ class SilRun:
         self.result: SilResult | None = None
         self._stop_signal: int | None = None
         self._finishing = False
-        self.injector: FaultInjector | None = None
-        if o.faults is not None:
-            self.injector = FaultInjector(o.faults, dt=self.config.vehicle.dt, n_followers=o.n_followers, seed=o.seed)
-            self.injector.attach(self)
 
     def _open(self) -> can.BusABC:
         bus = open_bus(self.options.bus, self.channel)
         self._buses.append(bus)
         return bus
+
+    def _wrap(self, bus: can.BusABC, wrapper: can.BusABC) -> can.BusABC:
+        """``wrapper`` (which shuts ``bus`` down with itself) replaces ``bus`` among the buses to close."""
+        self._buses[self._buses.index(bus)] = wrapper
+        return wrapper
 
     # -- the vehicles' side -----------------------------------------------------------------------------------
 

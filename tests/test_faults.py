@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 import can
@@ -27,6 +28,9 @@ from hil_sim.faults import (
     FAULT_CLASSES,
     FaultInjector,
     FaultSchedule,
+    FaultyBus,
+    FaultyController,
+    SkewedClock,
     builtin_schedules,
     listeners,
     load_schedule,
@@ -42,7 +46,11 @@ from sdhl_runtime.config import SdhlConfig
 from sdhl_runtime.errors import ConfigError
 from sdhl_runtime.fallback import JerkLimit
 from sdhl_runtime.plausibility import PLAUSIBILITY_REJECT_REASONS, PlausibilityLimits
+from sdhl_runtime.runner import drain
+from sdhl_runtime.solver import Controller
+from sdhl_runtime.state import ControllerInput
 
+from _seams import ManualClock
 from _solvers import ROOT, ensure
 
 DOCS = ROOT / "docs" / "faults"
@@ -190,6 +198,93 @@ def test_burst_drops_whole_windows_and_counts_them():
     assert gaps and inj.counts[0]["bursts"] >= 1 and inj.counts[0]["dropped"] == len(gaps)
     runs = np.split(np.array(gaps), np.where(np.diff(gaps) != 1)[0] + 1)
     assert all(len(r) % 4 == 0 for r in runs)  # each burst is 0.4 s = 4 frames (adjacent bursts merge)
+
+
+# --- the seams: a bus, a controller wrapper and a clock the nodes are built with; nothing patched ---------------
+
+def test_the_faulty_bus_is_a_bus_that_applies_the_frame_faults_to_what_is_sent_on_it():
+    channel = f"faulty-{uuid.uuid4().hex[:8]}"
+    inner = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    other = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    inj = FaultInjector(schedule_from_mapping({"name": "t", "faults": [
+        {"kind": "drop", "messages": ["LeaderState"], "start": 1.0, "end": 2.0}]}), dt=0.1, n_followers=2)
+    bus = inj.bus(inner)
+    assert isinstance(bus, FaultyBus) and isinstance(bus, can.BusABC)
+    assert bus.protocol == inner.protocol and bus.state == inner.state
+    enc = can_dbc.Encoder()
+    inj.before_step(0, 0.0, None)
+    bus.send(enc.encode(LeaderState(17.0, 0.0)))  # before the window: through
+    inj.before_step(10, 1.0, None)
+    bus.send(enc.encode(LeaderState(17.0, 0.0)))
+    bus.send(enc.encode(LeaderRadar(30.0, 0.0)), timeout=0.1)
+    assert [can_dbc.decode(m).name for m in drain(other)] == ["LeaderState", "LeaderRadar"]
+    assert inj.counts[0]["dropped"] == 1 and inj.onset[0] == 1.0
+    # what arrives is the wrapped bus's, through this bus's own receive filters
+    radar = can_dbc.frame_id(LeaderRadar)
+    bus.set_filters([{"can_id": radar, "can_mask": 0x7FF, "extended": False}])
+    other.send(enc.encode(LeaderState(17.0, 0.0)))
+    other.send(enc.encode(LeaderRadar(30.0, 0.0)))
+    got = bus.recv(timeout=1.0)
+    assert got is not None and got.arbitration_id == radar
+    assert bus.recv(timeout=0.0) is None
+    bus.shutdown()  # shuts the wrapped bus down with it; twice is harmless
+    bus.shutdown()
+    for b in (bus, inner):
+        with pytest.raises(can.CanOperationError):
+            b.send(enc.encode(LeaderRadar(30.0, 0.0)))
+    other.shutdown()
+
+
+def test_the_faulty_controller_has_the_controllers_interface_and_injects_only_in_its_window(build_dir):
+    ctrl = Controller(SdhlConfig(), build_dir=build_dir)
+    inj = FaultInjector(schedule_from_mapping({"name": "t", "faults": [
+        {"kind": "solver_timeout", "followers": [1], "start": 1.0, "end": 1.2, "duration_ms": 60.0},
+        {"kind": "solver_nonfinite", "followers": [2], "start": 1.0, "end": 1.1, "where": "plan"}]}),
+        dt=0.1, n_followers=2)
+    base = ManualClock()
+    clocks = {k: inj.node_clock(k, base) for k in (1, 2)}
+    wrapped = {k: inj.controller(k, ctrl) for k in (1, 2)}
+    assert all(isinstance(c, FaultyController) and c.inner is ctrl for c in wrapped.values())
+    for name in ("config", "build_dir", "fallback", "manifest", "horizon", "n_max", "a_min", "a_max"):
+        assert getattr(wrapped[1], name) is getattr(ctrl, name), name
+    assert inj.controller(1, ctrl) is not ctrl and FaultInjector(
+        schedule_from_mapping({"name": "none"}), dt=0.1, n_followers=2).controller(1, ctrl) is ctrl
+    s = ControllerInput(1, 17.0, 0.0, 17.0, 0.0, 15.0, 19.4, 0.0, 17.0, 0.0, 15.0).validate()
+    clean = ctrl.step(s)
+    seen = {}
+    for n in (9, 10, 11, 12):
+        inj.before_step(n, n / 10, None)
+        seen[n] = ({k: c.step(s) for k, c in wrapped.items()}, {k: c() for k, c in clocks.items()})
+    # the timeout: follower 1's clock 60 ms ahead after each step in [1.0, 1.2), for good; follower 2's untouched
+    assert [seen[n][1] for n in (9, 10, 11, 12)] == [{1: 0, 2: 0}, {1: 60_000_000, 2: 0}, {1: 120_000_000, 2: 0},
+                                                     {1: 120_000_000, 2: 0}]
+    assert inj.counts[0]["slow_solves"] == 2 and inj.onset[0] == 1.0
+    # the non-finite plan: follower 2's step at t = 1.0 claims success with NaN after u0, the others are the solve
+    bad = seen[10][0][2]
+    assert bad.status == "ok" and bad.u0 == clean.u0 and all(math.isnan(u) for u in bad.U[1:])
+    for n in (9, 11, 12):
+        assert all(r.ok and r.U == clean.U for r in seen[n][0].values())
+    assert seen[10][0][1].U == clean.U
+    assert inj.counts[1]["nonfinite_solves"] == 1 and inj.onset[1] == 1.0
+    assert wrapped[2].tree() == ctrl.tree()  # the inspection calls are the inner controller's
+
+
+def test_a_fault_run_builds_its_nodes_through_the_seams(build_dir):
+    sched = schedule_from_mapping({"name": "t", "faults": [
+        {"kind": "solver_timeout", "followers": [2], "start": 11.0, "end": 11.5},
+        {"kind": "drop", "messages": ["AccelCommand_1"], "start": 11.0, "end": 11.5}]})
+    scenario = Scenario(case=1, accel=1.0, range=1.0, duration=12.0)
+    run = SilRun(SilOptions(profile=scenario.profile(), duration=12.0, build_dir=build_dir, faults=sched,
+                            solve_timeout_ms=50.0))
+    n1, n2 = run.nodes
+    assert type(n1.controller) is Controller and isinstance(n2.controller, FaultyController)
+    assert all(isinstance(n.cpu_clock, SkewedClock) for n in (n1, n2))
+    assert all(isinstance(r.bus, FaultyBus) for r in run.runners)
+    m = run.run().metrics
+    timeout, drop = m["faults"]
+    assert timeout["injected"] == {"slow_solves": 5} and n2.stats.solver_timeouts == 5
+    assert drop["injected"] == {"dropped": 5} and m["missed_commands"] == 5
+    assert n1.cpu_clock.offset_ns == 0 and n2.cpu_clock.offset_ns == 5 * 60_000_000
 
 
 def test_world_plant_lag_and_sensor_hook(build_dir):
