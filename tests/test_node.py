@@ -27,8 +27,11 @@ from sdhl_runtime import ControllerNode
 from sdhl_runtime.config import SdhlConfig
 from sdhl_runtime.errors import ConfigError
 from sdhl_runtime.fallback import Applied, JerkLimit
+from sdhl_runtime.node import NodeTiming
 from sdhl_runtime.runner import RealtimeRunner
+from sdhl_runtime.solver import Controller
 
+from _seams import ManualClock, ScriptedController
 from _solvers import ensure
 
 PERIOD = 100_000_000
@@ -130,10 +133,17 @@ def test_ego_sensor_loss_commands_a_controlled_stop(build_dir):
     assert out[AccelCommand].accel == pytest.approx(node.stop.decel)
 
 
+def scripted_node(build_dir, k: int = 1, clock: ManualClock | None = None, **kw) -> ControllerNode:
+    """A node whose controller is a :class:`ScriptedController` (a slow or failed step on demand)."""
+    ctrl = ScriptedController(Controller(SdhlConfig(), build_dir=build_dir), clock)
+    if clock is not None:
+        kw["cpu_clock"] = clock
+    return ControllerNode(follower_index=k, controller=ctrl, **kw)
+
+
 def test_solver_failures_fall_back_then_stop_then_recover(build_dir):
-    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    node = scripted_node(build_dir)
     p = Platoon(1)
-    real_step = node.controller._step
     n = 0
 
     def run(steps: int) -> list[dict]:
@@ -146,11 +156,11 @@ def test_solver_failures_fall_back_then_stop_then_recover(build_dir):
         return seen
 
     run(3)
-    node.controller._step = lambda *a: 2  # noqa: SLF001 - injected numerical failure
+    node.controller.fail = True  # the solver reports a numerical failure
     first, second, third = run(3)
     assert first[AccelCommand].mode == Mode.ACC and first[ControllerStatus].faults & Fault.SOLVER_FAULT
     assert third[AccelCommand].mode == Mode.STOP
-    node.controller._step = real_step
+    node.controller.fail = False
     after = run(node.recover_after_successes + 1)
     assert after[0][AccelCommand].mode == Mode.STOP  # held until the solver has proven itself again
     assert after[-1][AccelCommand].mode == Mode.SDHL
@@ -243,13 +253,12 @@ class Drive:
 @pytest.mark.parametrize("v", [15.0, 17.0])
 def test_one_failed_solve_at_a_platoon_gap_moves_the_command_by_at_most_jerk_dt(build_dir, v):
     """The SMPC fails for one step at 15 m: the old 5 m + 1.8 s ACC commanded about -4 m/s^2 at once."""
-    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    node = scripted_node(build_dir)
     d = Drive(node, Platoon(1, v))
     settled = d.run(10)[-1][0]
-    real = node.controller._step
-    node.controller._step = lambda *a: 2  # noqa: SLF001 - one injected numerical failure
+    node.controller.fail = True  # one numerical failure
     (failed,) = d.run(1)
-    node.controller._step = real
+    node.controller.fail = False
     assert failed[1] == Mode.ACC and failed[2] is Applied.ACC
     assert abs(failed[0] - settled) <= STEP + 1e-9
     assert failed[0] >= settled - 0.1  # holding the platoon's gap asks for (almost) nothing: no phantom brake
@@ -296,15 +305,14 @@ def test_ego_loss_stop_ramps_at_the_jerk_limit(build_dir):
 
 
 def test_return_from_a_solver_stop_to_sdhl_is_bumpless(build_dir):
-    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    node = scripted_node(build_dir)
     d = Drive(node, Platoon(1))
     d.run(5)
-    real = node.controller._step
-    node.controller._step = lambda *a: 2  # noqa: SLF001 - injected failures: ACC, then STOP
+    node.controller.fail = True  # failures: ACC, then STOP
     failing = d.run(8)
     assert [s[1] for s in failing][:3] == [Mode.ACC, Mode.ACC, Mode.STOP]
     assert failing[-1][0] == pytest.approx(node.stop.decel)
-    node.controller._step = real
+    node.controller.fail = False
     held = d.run(node.recover_after_successes - 1)
     assert all(s[1] == Mode.STOP for s in held)  # held until the solver has proven itself
     back = d.run(10)
@@ -330,54 +338,46 @@ def test_the_jerk_limit_is_a_node_parameter(build_dir):
 
 
 class FakeClockBus(can.BusABC):
-    """A bus whose recv advances an injected clock instead of waiting, delivering scripted frames."""
+    """A bus whose recv advances an injected clock instead of waiting, delivering scripted frames (``recv`` itself
+    is overridden: BusABC.recv re-polls by the real clock)."""
 
-    def __init__(self, clock: list[int], frames_at: dict[int, list[can.Message]], step_cost_ns: int) -> None:
+    def __init__(self, clock: ManualClock, frames_at: dict[int, list[can.Message]]) -> None:
         self.clock = clock
         self.frames_at = frames_at
         self.sent: list[tuple[int, can.Message]] = []
-        self.step_cost_ns = step_cost_ns
         self._protocol = can.CanProtocol.CAN_20
         self.channel_info = "fake"
 
     def recv(self, timeout=None):
-        due = sorted(t for t in self.frames_at if t <= self.clock[0])
+        due = sorted(t for t in self.frames_at if t <= self.clock.now)
         for t in due:
             if self.frames_at[t]:
                 return self.frames_at[t].pop(0)
             del self.frames_at[t]
-        self.clock[0] += int((timeout or 0) * 1e9)
+        self.clock.advance(int((timeout or 0) * 1e9))
         return None
 
     def _recv_internal(self, timeout):  # pragma: no cover - recv is overridden
         return None, False
 
     def send(self, msg, timeout=None):
-        self.sent.append((self.clock[0], msg))
+        self.sent.append((self.clock.now, msg))
 
 
 def test_realtime_runner_uses_absolute_deadlines_and_counts_misses(build_dir):
-    clock = [0]
+    clock = ManualClock()
     p = Platoon(1)
     frames_at = {n * PERIOD - PERIOD // 2: p.all() for n in range(1, 8)}
-    bus = FakeClockBus(clock, frames_at, 0)
+    bus = FakeClockBus(clock, frames_at)
+    node = scripted_node(build_dir, clock=clock)
     costs = iter([1_000_000] * 3 + [150_000_000] + [1_000_000] * 10)  # the 4th step overruns its period
 
-    def cpu() -> int:
-        return clock[0]
+    def on_step(n, out):
+        node.controller.solve_ns = next(costs)  # the next step's solve takes this long on the runner's clock
 
-    node = ControllerNode(follower_index=1, build_dir=build_dir)
-
-    real_tick = node.tick
-
-    def slow_tick(now):
-        out = real_tick(now)
-        clock[0] += next(costs)
-        return out
-
-    node.tick = slow_tick
-    runner = RealtimeRunner(node, bus, period_ns=PERIOD, budget_ns=10_000_000, clock=cpu)
-    stats = runner.run(7)
+    node.controller.solve_ns = next(costs)
+    runner = RealtimeRunner(node, bus, period_ns=PERIOD, budget_ns=10_000_000, clock=clock)
+    stats = runner.run(7, on_step=on_step)
     send_times = [t for t, m in bus.sent if can_dbc.decode(m).name.startswith("AccelCommand")]
     assert len(send_times) == 7
     # the overrunning step, and the next one, whose deadline passed while the overrun was still computing
@@ -385,6 +385,84 @@ def test_realtime_runner_uses_absolute_deadlines_and_counts_misses(build_dir):
     # absolute deadlines: after the overrun, the runner catches up instead of drifting by 150 ms
     assert send_times[-1] - 6 * PERIOD < PERIOD
     assert sum(stats.histogram) == 7
+
+
+# --- the deadline and the solve timeout on the node's injected clock ----------------------------------------------
+
+BUDGET = 10_000_000
+TIMEOUT = 50_000_000
+
+
+def _drive(node: ControllerNode, p: Platoon, start: int, solve_ns: list[int]) -> list[dict]:
+    """One step per entry, each solve taking that long on the node's clock."""
+    out = []
+    for i, ns in enumerate(solve_ns):
+        node.controller.solve_ns = ns
+        n = start + i
+        feed(node, p.all(), n * PERIOD)
+        out.append(outputs(node.tick(n * PERIOD)))
+    return out
+
+
+@pytest.mark.parametrize("over", [0, 1], ids=["at_budget", "1ns_over"])
+def test_a_step_over_the_budget_is_flagged_deadline_miss_once_and_still_commands(build_dir, over):
+    """The node's budget (``NodeTiming.budget_ns``) on its injected clock: a step computing exactly the budget is
+    on time; 1 ns more sets DEADLINE_MISS in that step's status and counts one miss, and nothing else changes:
+    the step's SMPC command goes out in SDHL (a late command beats none), the next step is clean again."""
+    clock = ManualClock()
+    node = scripted_node(build_dir, clock=clock, timing=NodeTiming(period_ns=PERIOD, budget_ns=BUDGET))
+    p = Platoon(1)
+    before = _drive(node, p, 0, [1_000_000] * 5)
+    (slow,) = _drive(node, p, 5, [BUDGET + over])
+    after = _drive(node, p, 6, [1_000_000] * 3)
+    assert all(o[ControllerStatus].faults == Fault.NONE for o in before + after)
+    assert node.stats.compute_ns[5] == BUDGET + over
+    assert slow[ControllerStatus].faults == (Fault.DEADLINE_MISS if over else Fault.NONE)
+    assert node.stats.deadline_misses == over
+    assert slow[ControllerStatus].solve_time_us == (BUDGET + over) // 1000
+    assert slow[AccelCommand].mode == Mode.SDHL and node.applied is Applied.SDHL
+    assert node.stats.solver_failures == 0
+
+
+@pytest.mark.parametrize("over", [0, 1], ids=["at_timeout", "1ns_over"])
+def test_a_solve_over_the_timeout_is_one_solver_failure_with_the_acc_fallback(build_dir, over):
+    """``NodeTiming.solve_timeout_ns`` on the node's clock: a solve of exactly the timeout is used; 1 ns more and
+    its plan is discarded: that step is ACC with SOLVER_FAULT (the jerk-limited fallback), one timeout and one
+    failure are counted, and the next good solve returns to SDHL (no STOP for a single failure)."""
+    clock = ManualClock()
+    node = scripted_node(build_dir, clock=clock, timing=NodeTiming(period_ns=PERIOD, solve_timeout_ns=TIMEOUT))
+    p = Platoon(1)
+    _drive(node, p, 0, [1_000_000] * 5)
+    last = node.last_command
+    (slow,) = _drive(node, p, 5, [TIMEOUT + over])
+    assert node.stats.solver_timeouts == over and node.stats.solver_failures == over
+    if over:
+        assert slow[AccelCommand].mode == Mode.ACC and slow[ControllerStatus].faults == Fault.SOLVER_FAULT
+        assert node.applied is Applied.ACC
+        assert abs(slow[AccelCommand].accel - last) <= node.jerk_limit.jerk * PERIOD * 1e-9 + 1e-9
+    else:
+        assert slow[AccelCommand].mode == Mode.SDHL and slow[ControllerStatus].faults == Fault.NONE
+    (nxt,) = _drive(node, p, 6, [1_000_000])
+    assert nxt[AccelCommand].mode == Mode.SDHL and nxt[ControllerStatus].faults == Fault.NONE
+
+
+def test_slow_solves_in_a_row_stop_the_car_until_ten_good_solves(build_dir):
+    """Three solves over the timeout: ACC, ACC, then STOP (``stop_after_failures``); the stop is held until the
+    solver has been on time ``recover_after_successes`` steps in a row. Each slow solve counted once."""
+    clock = ManualClock()
+    node = scripted_node(build_dir, clock=clock,
+                         timing=NodeTiming(period_ns=PERIOD, budget_ns=BUDGET, solve_timeout_ns=TIMEOUT))
+    p = Platoon(1)
+    _drive(node, p, 0, [1_000_000] * 5)
+    slow = _drive(node, p, 5, [TIMEOUT + 1] * 3)
+    assert [o[AccelCommand].mode for o in slow] == [Mode.ACC, Mode.ACC, Mode.STOP]
+    # a solve over the timeout is over the budget too: both flags, each step
+    assert all(o[ControllerStatus].faults == Fault.SOLVER_FAULT | Fault.DEADLINE_MISS for o in slow)
+    assert node.stats.solver_timeouts == 3 and node.stats.deadline_misses == 3
+    good = _drive(node, p, 8, [1_000_000] * node.recover_after_successes)
+    modes = [o[AccelCommand].mode for o in good]
+    assert modes == [Mode.STOP] * (node.recover_after_successes - 1) + [Mode.SDHL]
+    assert node.stats.solver_timeouts == 3 and node.stats.deadline_misses == 3 and node.stats.solver_failures == 3
 
 
 # --- the safety layer in the node (issue 13) ---------------------------------------------------------------------

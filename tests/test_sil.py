@@ -14,10 +14,12 @@ import numpy as np
 import pytest
 
 import can_dbc
+from hil_sim.faults import schedule_from_mapping
 from hil_sim.profiles import Scenario
 from hil_sim.sil import SilOptions, SilRun
 from sdhl_runtime.config import SdhlConfig
 
+from _seams import ManualClock
 from _solvers import ROOT, ensure
 
 LEADER_IDS = {can_dbc.frame_id(t) for t in (can_dbc.LeaderState, can_dbc.LeaderRadar, can_dbc.LeaderPosition)}
@@ -111,22 +113,62 @@ def test_ego_sensor_loss_brings_the_car_to_a_controlled_stop(build_dir):
 
 
 def test_injected_solver_fault_is_survived(build_dir):
-    window = range(150, 160)
-
-    def on_step(n, run):
-        node = run.nodes[0]
-        if n + 1 == window.start:
-            node._real = node.controller._step  # noqa: SLF001 - fault injection
-            node.controller._step = lambda *a: 2
-        elif n + 1 == window.stop:
-            node.controller._step = node._real
-
-    run, res = run_sil(build_dir, "virtual", duration=40.0, on_step=on_step)
+    window = range(150, 160)  # steps: t in [15.0, 16.0)
+    faults = schedule_from_mapping({"name": "nan", "faults": [
+        {"kind": "solver_nonfinite", "followers": [1], "start": window.start / 10, "end": window.stop / 10}]})
+    run, res = run_sil(build_dir, "virtual", duration=40.0, faults=faults)
     m = res.metrics
     assert m["collisions"] == [0, 0] and min(m["min_gap"]) > 5.0
     assert run.nodes[0].stats.solver_failures == len(window)
     modes = [(c["from"], c["to"]) for c in m["mode_changes"] if c["follower"] == 1]
     assert ("SDHL", "ACC") in modes and ("STOP", "SDHL") in modes
+
+
+class StepCosts:
+    """The lock-step runners' CPU clock (``SilOptions.runner_cpu_clock``): a runner reads it at the start and at the
+    end of each of its steps, so runner step ``j`` (step ``n``, follower ``k``: ``j = n * followers + k - 1``) costs
+    ``costs.get(j, default)`` ns."""
+
+    def __init__(self, costs: dict[int, int], default: int) -> None:
+        self.costs = costs
+        self.default = default
+        self.calls = 0
+        self.now = 0
+
+    def __call__(self) -> int:
+        j, end = divmod(self.calls, 2)
+        self.calls += 1
+        if end:
+            self.now += self.costs.get(j, self.default)
+        return self.now
+
+
+# timing fields of metrics.json, and what only the realtime pacing adds
+TIMING_FIELDS = {"compute_time_us", "compute_histogram", "wall_time_s", "realtime_factor", "deadline_misses"}
+
+
+def test_the_lockstep_budget_is_checked_once_per_step_on_the_injected_cpu_clock(build_dir):
+    """The SIL's lock-step budget (``budget_ms``, per node step, on the runners' CPU clock): follower 1's step 30
+    takes exactly the budget (on time), follower 2's step 40 one nanosecond more (one miss, in its histogram's
+    next bucket). A miss is counted, nothing more: the run is otherwise the run without it. The nodes' own clock
+    is frozen, so they flag nothing (the node's deadline is tested in test_node.py)."""
+    budget = 10_000_000
+    slow = StepCosts({30 * 2: budget, 40 * 2 + 1: budget + 1}, default=1_000_000)
+    run, res = run_sil(build_dir, "virtual", duration=12.0, budget_ms=10.0, runner_cpu_clock=slow,
+                       node_clock=ManualClock())
+    m = res.metrics
+    assert m["steps"] == 120 and slow.calls == 2 * 2 * 120
+    assert m["deadline_misses"] == 1
+    hist = m["compute_histogram"]
+    assert [h["steps"] for h in hist] == [120, 120] and [h["deadline_misses"] for h in hist] == [0, 1]
+    assert hist[0]["histogram"]["<=10000us"] == 1 and hist[0]["histogram"]["<=1000us"] == 119
+    assert hist[1]["histogram"]["<=20000us"] == 1 and hist[1]["histogram"]["<=1000us"] == 119
+    assert all(n.stats.deadline_misses == 0 for n in run.nodes)
+    _, clean = run_sil(build_dir, "virtual", duration=12.0, budget_ms=10.0,
+                       runner_cpu_clock=StepCosts({}, default=1_000_000), node_clock=ManualClock())
+    assert clean.metrics["deadline_misses"] == 0
+    assert {k: v for k, v in m.items() if k not in TIMING_FIELDS} == \
+        {k: v for k, v in clean.metrics.items() if k not in TIMING_FIELDS}
 
 
 def test_can_log_decoded_with_cantools_reproduces_trajectory_speeds(build_dir, tmp_path):
