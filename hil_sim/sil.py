@@ -11,9 +11,10 @@ Each step ``n`` (time ``t = n * dt``):
 4. every frame on the bus is written to a candump ``.log`` stamped with simulated time.
 
 The simulator reaches the controllers only through these frames. Lock-step is the default; ``realtime``
-paces the loop by absolute monotonic deadlines. The nodes' clock and the lock-step runners' CPU clock are
-injected (``SilOptions.node_clock``, ``runner_cpu_clock``), so the timing logic is tested without timing anything.
-Sensor values beyond a signal's DBC range saturate there (a radar's maximum range, say), as a real sensor does.
+paces the whole step with :class:`~sdhl_runtime.runner.RealtimeRunner` (absolute monotonic deadlines; a step that
+starts more than a period late skips the periods it lost). Every clock is injected (``SilOptions.node_clock``,
+``runner_cpu_clock``, ``clock`` and ``sleep``), so the timing logic is tested without timing anything. Sensor
+values beyond a signal's DBC range saturate there (a radar's maximum range, say), as a real sensor does.
 
 Faults (``SilOptions.faults``, a :class:`hil_sim.faults.FaultSchedule`) act between the senders and the bus, on the
 sensor values, on the plant's actuator lag and on a node's controller (each node is built with the injector's
@@ -62,7 +63,7 @@ from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.jsonio import dumps
 from sdhl_runtime.node import ControllerNode, NodeTiming
 from sdhl_runtime.plausibility import PlausibilityLimits
-from sdhl_runtime.runner import LockstepRunner, drain
+from sdhl_runtime.runner import LockstepRunner, RealtimeRunner, TimingStats, drain
 from sdhl_runtime.solver import DEFAULT_BUILD_DIR, Controller
 
 from .faults import FaultInjector, FaultSchedule
@@ -135,8 +136,11 @@ class SilOptions:
     # The clocks (monotonic ns), injected so that the timing logic is tested without timing anything:
     # the nodes' (ControllerNode(cpu_clock=...): step and solve time, DEADLINE_MISS, the solve timeout),
     node_clock: Callable[[], int] = time.perf_counter_ns
-    # and the lock-step runners' CPU clock (LockstepRunner(cpu_clock=...): the per-step budget check)
+    # the lock-step runners' CPU clock (LockstepRunner(cpu_clock=...): the per-step budget check),
     runner_cpu_clock: Callable[[], int] = time.thread_time_ns
+    # and, with ``realtime``, the pacing's clock and sleep (sdhl_runtime.runner.RealtimeRunner).
+    clock: Callable[[], int] = time.monotonic_ns
+    sleep: Callable[[float], None] = time.sleep
 
     def __post_init__(self) -> None:
         if self.bus not in BUSES:
@@ -237,6 +241,7 @@ class SilRun:
         self.result: SilResult | None = None
         self._stop_signal: int | None = None
         self._finishing = False
+        self.pacing: TimingStats | None = None  # with ``realtime``: the real-time runner's timing of whole steps
 
     def _open(self) -> can.BusABC:
         bus = open_bus(self.options.bus, self.channel)
@@ -407,8 +412,6 @@ class SilRun:
         else:
             self._log_writer = _NullWriter()
         n_steps = self.world.n_steps
-        period = self.config.vehicle.dt
-        t_start = time.monotonic()
         late = 0
         error: BaseException | None = None
         restore = self._install_signals() if o.handle_signals else None
@@ -417,18 +420,11 @@ class SilRun:
         gc.collect()
         gc.freeze()
         try:
-            for n in range(n_steps):
-                if self._stop_signal is not None:
-                    raise KeyboardInterrupt
-                if o.realtime:
-                    delay = t_start + n * period - time.monotonic()
-                    if delay > 0:
-                        time.sleep(delay)
-                    elif delay < -period:
-                        late += 1
-                self.step(n)
-                if progress is not None:
-                    progress(n + 1, n_steps)
+            if o.realtime:
+                late = self._run_realtime(n_steps, progress)
+            else:
+                for n in range(n_steps):
+                    self._advance(n, n_steps, progress)
             partial = False
         except BaseException as exc:  # noqa: BLE001 - the files below are written whatever ended the run
             error = exc
@@ -456,6 +452,31 @@ class SilRun:
         if error is not None and not isinstance(error, KeyboardInterrupt):
             raise error
         return self.result
+
+    def _advance(self, n: int, n_steps: int, progress: Callable[[int, int], None] | None) -> None:
+        if self._stop_signal is not None:
+            raise KeyboardInterrupt
+        self.step(n)
+        if progress is not None:
+            progress(n + 1, n_steps)
+
+    def _run_realtime(self, n_steps: int, progress: Callable[[int, int], None] | None) -> int:
+        """Every step paced by :class:`~sdhl_runtime.runner.RealtimeRunner` (the real-time runner of ``sdhl
+        node``): step ``n`` starts at the absolute deadline ``t0 + n * dt`` of ``options.clock``, waiting through
+        ``options.sleep``; a step that starts more than a period late skips the periods it lost (simulated time
+        then lags the clock by them) instead of running a burst of catch-up steps. Returns those lost periods."""
+        if n_steps <= 0:
+            return 0
+        o = self.options
+        steps = _SimulatorSteps(self, n_steps, progress)
+        pacer = RealtimeRunner(steps, None, period_ns=self.dt_ns, budget_ns=self.dt_ns, clock=o.clock, sleep=o.sleep)
+
+        def after(_window: int, _frames: list[can.Message]) -> None:
+            if steps.done >= n_steps:
+                pacer.stop = True
+
+        self.pacing = pacer.run(None, on_step=after)
+        return self.pacing.late_starts
 
     def _install_signals(self) -> Callable[[], None] | None:
         """SIGINT/SIGTERM: stop at the next step boundary; a second one interrupts at once (if not finishing)."""
@@ -523,6 +544,7 @@ class SilRun:
             "partial": partial,
             "steps": int(traj.t.size - 1),
             "collisions_detail": [{"t": c.t, "front": c.front, "rear": c.rear} for c in self.world.collisions],
+            # per node, the lock-step budget (CPU time); with ``realtime``, the periods the pacing lost too
             "deadline_misses": sum(r.timing.deadline_misses for r in self.runners) + late_starts,
             "budget_ms": self.options.budget_ms,
             "compute_time_us": {
@@ -569,6 +591,8 @@ class SilRun:
                            for k in range(1, self.options.n_followers + 1)]
         m["fallback_max_jerk"] = [self._fallback_max_jerk(traj, node) for node in self.nodes]
         m["fallback_jerk_limit"] = [node.jerk_limit.jerk for node in self.nodes]
+        if self.pacing is not None:
+            m["realtime_pacing"] = self.pacing.as_dict()  # whole steps against the period
         if self.injector is not None:
             m["fault_schedule"] = self.injector.schedule.name
             m["faults"] = self.injector.report(self.evidence)
@@ -604,6 +628,25 @@ def _write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(dumps(obj) + "\n")
     os.replace(tmp, path)
+
+
+class _SimulatorSteps:
+    """The SIL's whole step (vehicles, every node, the world) as what a RealtimeRunner paces: each ``tick`` runs
+    the next simulated step. It has no bus: the nodes are stepped in lock-step inside it, at simulated time."""
+
+    def __init__(self, run: SilRun, n_steps: int, progress: Callable[[int, int], None] | None) -> None:
+        self.run = run
+        self.n_steps = n_steps
+        self.progress = progress
+        self.done = 0
+
+    def on_frame(self, msg: can.Message, now_ns: int) -> None:  # pragma: no cover - the pacer has no bus
+        raise AssertionError("the SIL's real-time pacing receives no frames")
+
+    def tick(self, now_ns: int) -> list[can.Message]:
+        self.run._advance(self.done, self.n_steps, self.progress)
+        self.done += 1
+        return []
 
 
 class _NullWriter:

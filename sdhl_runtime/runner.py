@@ -2,8 +2,8 @@
 
 Real-time pacing uses absolute deadlines from an injected monotonic clock (``t0 + n * period``), so a slow
 step does not shift every later one; a step that finishes after its period ends is a deadline miss. A compute
--time histogram is kept. The clock is injected (waiting happens in ``bus.recv``), so the timing logic is
-tested without waiting.
+-time histogram is kept. The clock is injected (waiting happens in ``bus.recv``, or in an injected ``sleep``
+when there is no bus), so the timing logic is tested without waiting.
 """
 
 from __future__ import annotations
@@ -11,11 +11,19 @@ from __future__ import annotations
 import gc
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Protocol
 
 import can
 
 from .node import ControllerNode
+
+
+class Steppable(Protocol):
+    """What a runner paces: a :class:`ControllerNode`, or anything stepped like one (the SIL's whole step)."""
+
+    def on_frame(self, msg: can.Message, now_ns: int) -> None: ...
+
+    def tick(self, now_ns: int) -> list[can.Message]: ...
 
 # Histogram bucket upper edges in microseconds (the last bucket is open).
 HISTOGRAM_EDGES_US = (10, 20, 50, 100, 200, 500, 1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000)
@@ -107,16 +115,24 @@ class RealtimeRunner:
     ``stop`` (set by a signal handler, say) ends the run within one receive timeout (at most ``poll_s``); frames from
     ``extra()`` (a heartbeat) are sent after the node's own each step. Waiting happens in ``bus.recv``, so an
     injected clock and a fake bus test the timing logic without waiting.
+
+    Without a bus (``bus=None``: something that receives nothing and sends nothing, as the SIL's whole step, which
+    steps its nodes itself) the runner waits for each deadline in ``sleep`` (seconds, at most ``poll_s`` at a time);
+    ``period_ns`` must then be given unless ``node`` has a ``timing.period_ns``.
     """
 
-    def __init__(self, node: ControllerNode, bus: can.BusABC, period_ns: int | None = None,
+    def __init__(self, node: ControllerNode | Steppable, bus: can.BusABC | None, period_ns: int | None = None,
                  budget_ns: int = 10_000_000, clock: Callable[[], int] = time.monotonic_ns,
-                 trigger_id: int | None = None, poll_s: float = 0.01) -> None:
+                 trigger_id: int | None = None, poll_s: float = 0.01,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        if bus is None and trigger_id is not None:
+            raise ValueError("RealtimeRunner: a trigger frame needs a bus to arrive on")
         self.node = node
         self.poll_s = poll_s
         self.bus = bus
-        self.period_ns = period_ns or node.timing.period_ns
+        self.period_ns = period_ns or node.timing.period_ns  # type: ignore[union-attr]
         self.clock = clock
+        self.sleep = sleep
         self.trigger_id = trigger_id
         self.timing = TimingStats(budget_ns)
         self.stop = False
@@ -127,6 +143,8 @@ class RealtimeRunner:
     def run(self, n_steps: int | None, on_step: Callable[[int, list[can.Message]], None] | None = None,
             extra: Callable[[], list[can.Message]] | None = None) -> TimingStats:
         """Run ``n_steps`` periods (``None``: until ``stop`` is set)."""
+        if extra is not None and self.bus is None:
+            raise ValueError("RealtimeRunner.run: extra frames need a bus to be sent on")
         gc.collect()
         gc.freeze()  # long-lived objects out of the cyclic collector: no full-heap pauses inside a period
         try:
@@ -142,6 +160,9 @@ class RealtimeRunner:
             now = self.clock()
             if now >= deadline:
                 return None
+            if self.bus is None:
+                self.sleep(min((deadline - now) / 1e9, self.poll_s))
+                continue
             msg = self.bus.recv(timeout=min((deadline - now) / 1e9, self.poll_s))
             if msg is None:
                 continue
@@ -176,10 +197,11 @@ class RealtimeRunner:
                 n += lost
                 deadline = t0 + n * period
             out = self.node.tick(start)
-            for msg in out:
-                self.bus.send(msg)
+            if self.bus is not None:
+                for msg in out:
+                    self.bus.send(msg)
             end = self.clock()
-            if extra is not None:
+            if extra is not None and self.bus is not None:  # (run() refuses extra without a bus)
                 for msg in extra():
                     self.bus.send(msg)
             self.timing.record(end - start, end - start > budget or end - deadline > budget)

@@ -387,6 +387,48 @@ def test_realtime_runner_uses_absolute_deadlines_and_counts_misses(build_dir):
     assert sum(stats.histogram) == 7
 
 
+class Ticks:
+    """Something a runner paces without a bus: each tick takes ``cost_ns`` of the clock (one entry per tick)."""
+
+    def __init__(self, clock: ManualClock, costs: list[int]) -> None:
+        self.clock = clock
+        self.costs = costs
+        self.at: list[int] = []
+
+    def on_frame(self, msg, now_ns):  # pragma: no cover - no bus, no frames
+        raise AssertionError
+
+    def tick(self, now_ns):
+        self.at.append(now_ns)
+        self.clock.advance(self.costs[len(self.at) - 1])
+        return []
+
+
+def test_realtime_runner_without_a_bus_waits_for_its_deadlines_in_the_injected_sleep():
+    """The SIL's pacing: no bus, the deadlines t0 + n * period slept for; a step over the budget is one miss, a
+    step that starts more than a period late skips the periods it lost (no burst of catch-up steps)."""
+    clock = ManualClock(now=5_000)
+    costs = [1_000_000, 10_000_000, 10_000_001, 1_000_000, 250_000_000, 1_000_000, 1_000_000]
+    ticks = Ticks(clock, costs)
+    runner = RealtimeRunner(ticks, None, period_ns=PERIOD, budget_ns=10_000_000, clock=clock, sleep=clock.sleep)
+    stats = runner.run(None, on_step=lambda n, out: setattr(runner, "stop", len(ticks.at) == len(costs)))
+    t0 = 5_000
+    # on time until the 250 ms step (the 5th, at t0 + 4 periods). It ends at t0 + 650 ms: the period with deadline
+    # t0 + 500 is lost (skipped, not caught up), the 6th step runs at once, in the period with deadline t0 + 600,
+    # and the 7th on time again at t0 + 700 (absolute deadlines: no drift)
+    assert ticks.at == [t0, t0 + PERIOD, t0 + 2 * PERIOD, t0 + 3 * PERIOD, t0 + 4 * PERIOD, t0 + 650_000_000,
+                        t0 + 7 * PERIOD]
+    assert stats.steps == 7 and stats.late_starts == 1
+    # exactly the budget is not a miss, 1 ns over is; the 250 ms step is one; the 6th, whose command goes out 51 ms
+    # after its deadline, another
+    assert stats.deadline_misses == 3
+    assert all(0 < s <= runner.poll_s for s in clock.slept)  # every wait is the injected sleep, in short slices
+    with pytest.raises(ValueError, match="trigger"):
+        RealtimeRunner(ticks, None, period_ns=PERIOD, trigger_id=0x141)
+    with pytest.raises(ValueError, match="extra"):
+        runner.run(1, extra=lambda: [])
+
+
 # --- the deadline and the solve timeout on the node's injected clock ----------------------------------------------
 
 BUDGET = 10_000_000

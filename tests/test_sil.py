@@ -171,6 +171,33 @@ def test_the_lockstep_budget_is_checked_once_per_step_on_the_injected_cpu_clock(
         {k: v for k, v in clean.metrics.items() if k not in TIMING_FIELDS}
 
 
+def test_realtime_sil_is_paced_by_the_realtime_runner_on_the_injected_clock(build_dir):
+    """``realtime``: step n starts at t0 + n * dt of ``SilOptions.clock``, waiting in ``SilOptions.sleep`` (nothing
+    waits for real here). Step 5 takes 250 ms: the period it overran into is lost, counted as a late start (a
+    deadline miss of the run), the next step runs at once, and the grid holds after it (absolute deadlines, no
+    burst of catch-up steps). Every simulated step still runs."""
+    period = 100_000_000
+    clock = ManualClock(now=7_000)
+    starts: list[int] = []
+
+    def on_step(n, run):  # the end of each simulated step; nothing else moves the clock inside a step
+        starts.append(clock.now)
+        if n == 5:
+            clock.advance(250_000_000)
+
+    run, res = run_sil(build_dir, "virtual", duration=12.0, realtime=True, clock=clock, sleep=clock.sleep,
+                       node_clock=ManualClock(), runner_cpu_clock=ManualClock(), on_step=on_step)
+    m = res.metrics
+    assert m["steps"] == 120 and m["partial"] is False and len(starts) == 120
+    t0 = 7_000
+    assert starts == [t0 + n * period for n in range(6)] + [t0 + 750_000_000] + \
+        [t0 + (n + 1) * period for n in range(7, 120)]
+    assert m["deadline_misses"] == 1  # the lost period (the nodes and the lock-step budget: none)
+    assert m["realtime_pacing"]["late_starts"] == 1 and m["realtime_pacing"]["steps"] == 120
+    assert m["realtime_pacing"]["deadline_misses"] == 1  # the 250 ms step itself, against the 100 ms period
+    assert clock.slept and all(0 < s <= 0.01 for s in clock.slept)
+
+
 def test_can_log_decoded_with_cantools_reproduces_trajectory_speeds(build_dir, tmp_path):
     run_sil(build_dir, "virtual", out=tmp_path, duration=12.0)
     db = cantools.database.load_file(can_dbc.DBC_PATH)
