@@ -32,8 +32,6 @@ class ReferenceTree:
     a_pred: list[float] = field(default_factory=list)
     v_leader: list[float] = field(default_factory=list)
     radar_gap: list[float] = field(default_factory=list)
-    # every candidate that was put on the list and never added: (realisation probability, depth)
-    left_out: list[tuple[float, int]] = field(default_factory=list)
     # per added node: the m interval probabilities of its children (empty at depth N)
     child_probs: list[list[float]] = field(default_factory=list)
 
@@ -122,7 +120,6 @@ def build_tree(config: SdhlConfig, s: ControllerInput) -> ReferenceTree:
         d = t.depth[parent] + 1
         node = add(parent, p, -neg_pi, a, predecessor_accel(s, d, a))
         push_children(node)
-    t.left_out = [(-item[0], t.depth[item[2]] + 1) for item in heap]
     return t
 
 

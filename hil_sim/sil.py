@@ -670,13 +670,3 @@ def _format_row(row: tuple[Any, ...]) -> list[Any]:
     t, vehicle, role, x, v, a, gap, u, mode = row
     return [f"{t:.3f}", vehicle, role, f"{x:.4f}", f"{v:.4f}", f"{a:.4f}",
             "" if gap is None else f"{gap:.4f}", "" if u is None else f"{u:.4f}", mode or ""]
-
-
-def write_trajectories(world: World, path: Path) -> None:
-    """``t, vehicle, role, x, v, a, gap, u, mode``: one row per vehicle and step (DESIGN.md)."""
-    traj = world.trajectories()
-    with path.open("w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(TRAJECTORY_COLUMNS)
-        for row in traj.rows():
-            w.writerow(_format_row(row))

@@ -16,7 +16,7 @@ __all__ = ["SdhlConfig", "spec_hash", "SdhlError", "ConfigError", "FrameError", 
 
 def __getattr__(name: str) -> Any:
     # Lazy so that `import sdhl_runtime` stays cheap and the CLI only loads what a subcommand needs.
-    if name in ("Controller", "StepResult", "ControllerState"):
+    if name in ("Controller", "StepResult"):
         from . import solver
 
         return getattr(solver, name)

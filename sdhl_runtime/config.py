@@ -260,9 +260,6 @@ class SdhlConfig:
         """Symbol prefix and directory name of the generated solver; unique per (controller, size)."""
         return f"{self.controller}_n{self.n_nodes}"
 
-    def with_(self, **changes: Any) -> "SdhlConfig":
-        return dataclasses.replace(self, **changes)
-
     def with_nodes(self, n_max: int) -> "SdhlConfig":
         return dataclasses.replace(self, tree=dataclasses.replace(self.tree, n_max=n_max))
 

@@ -82,6 +82,18 @@ def outputs(frames: list[can.Message]) -> dict[type, object]:
     return {type(d.message): d.message for d in map(can_dbc.decode, frames)}
 
 
+def test_the_package_exports_resolve_and_nothing_else_does():
+    """Every name of ``sdhl_runtime.__all__`` resolves (the lazy ones too); a name it does not export is an
+    AttributeError, not a half-working lazy import (``ControllerState`` was one)."""
+    import sdhl_runtime
+
+    for name in sdhl_runtime.__all__:
+        assert getattr(sdhl_runtime, name) is not None, name
+    assert sdhl_runtime.ControllerNode is ControllerNode
+    with pytest.raises(AttributeError):
+        sdhl_runtime.ControllerState  # noqa: B018
+
+
 def test_steady_platoon_runs_sdhl_and_broadcasts_plan(build_dir):
     node = ControllerNode(follower_index=2, build_dir=build_dir)
     p = Platoon(2)
