@@ -423,7 +423,10 @@ def test_realtime_runner_without_a_bus_waits_for_its_deadlines_in_the_injected_s
     costs = [1_000_000, 10_000_000, 10_000_001, 1_000_000, 250_000_000, 1_000_000, 1_000_000]
     ticks = Ticks(clock, costs)
     runner = RealtimeRunner(ticks, None, period_ns=PERIOD, budget_ns=10_000_000, clock=clock, sleep=clock.sleep)
-    stats = runner.run(None, on_step=lambda n, out: setattr(runner, "stop", len(ticks.at) == len(costs)))
+    def until_done(n, out):
+        runner.stop = len(ticks.at) == len(costs)
+
+    stats = runner.run(None, on_step=until_done)
     t0 = 5_000
     # on time until the 250 ms step (the 5th, at t0 + 4 periods). It ends at t0 + 650 ms: the period with deadline
     # t0 + 500 is lost (skipped, not caught up), the 6th step runs at once, in the period with deadline t0 + 600,
