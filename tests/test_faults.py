@@ -245,6 +245,9 @@ def test_the_faulty_controller_has_the_controllers_interface_and_injects_only_in
     clocks = {k: inj.node_clock(k, base) for k in (1, 2)}
     wrapped = {k: inj.controller(k, ctrl) for k in (1, 2)}
     assert all(isinstance(c, FaultyController) and c.inner is ctrl for c in wrapped.values())
+    # every public attribute and method of the Controller is the wrapper's too (a new one must be delegated)
+    public = sorted({n for n in (*vars(ctrl), *dir(Controller)) if not n.startswith("_")})
+    assert public and [n for n in public if not hasattr(wrapped[1], n)] == []
     for name in ("config", "build_dir", "fallback", "manifest", "horizon", "n_max", "a_min", "a_max"):
         assert getattr(wrapped[1], name) is getattr(ctrl, name), name
     assert inj.controller(1, ctrl) is not ctrl and FaultInjector(
