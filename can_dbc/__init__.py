@@ -16,7 +16,7 @@ E2E data ID of every message: ``0x4000 + frame ID`` (DBC attribute ``E2EDataID``
 
 Sender: ``Encoder().encode(msg) -> can.Message``. Receiver::
 
-    decoded = decode(frame)                       # FrameError(reason) on a bad frame
+    decoded = decode(frame)                       # can_dbc.FrameError(reason) on a bad frame
     problem = monitor.check(decoded.frame_id, decoded.counter)   # None, "repeated_counter", "counter_jump"
 
 Any tool can decode the traffic with cantools alone: ``cantools.database.load_file(DBC_PATH)``.
@@ -24,23 +24,10 @@ Any tool can decode the traffic with cantools alone: ``cantools.database.load_fi
 
 from __future__ import annotations
 
-from sdhl_runtime.errors import FrameError
+from typing import TYPE_CHECKING, Any
 
-from .codec import (
-    DBC_PATH,
-    DECODE_REJECT_REASONS,
-    FRAME_LENGTH,
-    REJECT_REASONS,
-    Decoded,
-    Encoder,
-    decode,
-    encode,
-    frame_id,
-    frame_ids,
-    load_database,
-    message_name,
-)
 from .e2e import COUNTER_MODULO, COUNTER_REJECT_REASONS, CounterMonitor, crc16_ccitt_false, e2e_crc
+from .errors import CanDbcError, DbcError, FrameError
 from .messages import (
     FOLLOWER_MESSAGE_TYPES,
     HEARTBEAT_COUNT_MAX,
@@ -65,6 +52,39 @@ from .messages import (
     VehicleState,
 )
 
+if TYPE_CHECKING:
+    from .codec import (
+        DBC_PATH,
+        DECODE_REJECT_REASONS,
+        FRAME_LENGTH,
+        REJECT_REASONS,
+        Decoded,
+        Encoder,
+        decode,
+        encode,
+        frame_id,
+        frame_ids,
+        load_database,
+        message_name,
+    )
+
+# The codec loads and checks the DBC with cantools (and imports python-can): done on first use, so that the
+# errors, the messages and the E2E helpers stay importable with the standard library alone (sdhl_runtime.errors
+# imports can_dbc.errors, and a runtime module like sdhl_runtime.safety must not pull in python-can).
+_CODEC_NAMES = frozenset({
+    "DBC_PATH", "DECODE_REJECT_REASONS", "FRAME_LENGTH", "REJECT_REASONS", "Decoded", "Encoder", "decode", "encode",
+    "frame_id", "frame_ids", "load_database", "message_name",
+})
+
+
+def __getattr__(name: str) -> Any:
+    if name in _CODEC_NAMES:
+        from . import codec
+
+        return getattr(codec, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 __all__ = [
     "COUNTER_MODULO",
     "COUNTER_REJECT_REASONS",
@@ -79,8 +99,10 @@ __all__ = [
     "PLAN_LENGTH",
     "REJECT_REASONS",
     "AccelCommand",
+    "CanDbcError",
     "ControllerStatus",
     "CounterMonitor",
+    "DbcError",
     "Decoded",
     "EgoRangeRate",
     "EgoSensors",

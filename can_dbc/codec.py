@@ -24,8 +24,6 @@ import can
 import cantools
 from cantools.database.can import Database
 
-from sdhl_runtime.errors import FrameError, InternalError
-
 from .e2e import (
     COUNTER_BITS,
     COUNTER_MODULO,
@@ -34,6 +32,7 @@ from .e2e import (
     CRC_BYTES,
     e2e_crc,
 )
+from .errors import DbcError, FrameError
 from .messages import (
     MAX_FOLLOWERS,
     PLAN_LENGTH,
@@ -254,16 +253,16 @@ class _Layout:
 
 def _signal_layout(message_name: str, sig: cantools.database.can.Signal) -> _Signal:
     if sig.byte_order != "little_endian":
-        raise InternalError(f"{DBC_PATH.name}: {message_name}.{sig.name} is not little-endian")
+        raise DbcError(f"{DBC_PATH.name}: {message_name}.{sig.name} is not little-endian")
     if sig.minimum is None or sig.maximum is None:
-        raise InternalError(f"{DBC_PATH.name}: {message_name}.{sig.name} has no [min|max]")
+        raise DbcError(f"{DBC_PATH.name}: {message_name}.{sig.name} has no [min|max]")
     scale, offset = float(sig.scale), float(sig.offset)
     raw_min = round((sig.minimum - offset) / scale)
     raw_max = round((sig.maximum - offset) / scale)
     lowest, highest = (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1) if sig.is_signed \
         else (0, (1 << sig.length) - 1)
     if not lowest <= raw_min <= raw_max <= highest:
-        raise InternalError(f"{DBC_PATH.name}: {message_name}.{sig.name} [min|max] does not fit its bits")
+        raise DbcError(f"{DBC_PATH.name}: {message_name}.{sig.name} [min|max] does not fit its bits")
     return _Signal(
         name=sig.name, start=sig.start, mask=(1 << sig.length) - 1,
         sign_bit=(1 << (sig.length - 1)) if sig.is_signed else 0,
@@ -283,21 +282,21 @@ def _build_layouts(db: Database) -> tuple[dict[int, _Layout], dict[tuple[type, i
         where = f"{DBC_PATH.name}: {message.name}"
         match = _NAME_RE.match(message.name)
         if match is None or match["base"] not in kinds_by_name:
-            raise InternalError(f"{where}: no message type for this name")
+            raise DbcError(f"{where}: no message type for this name")
         msg_type, kind = kinds_by_name[match["base"]]
         index = int(match["index"]) if match["index"] is not None else None
         if kind.per_follower != (index is not None) or (index is not None and not 1 <= index <= MAX_FOLLOWERS):
-            raise InternalError(f"{where}: follower index does not match the message type")
+            raise DbcError(f"{where}: follower index does not match the message type")
         if message.length != FRAME_LENGTH or message.is_extended_frame or message.is_fd:
-            raise InternalError(f"{where}: must be a classic 8-byte frame with an 11-bit ID")
+            raise DbcError(f"{where}: must be a classic 8-byte frame with an 11-bit ID")
         attribute = message.dbc.attributes.get(DATA_ID_ATTRIBUTE) if message.dbc is not None else None
         if attribute is None:
-            raise InternalError(f"{where}: no {DATA_ID_ATTRIBUTE} attribute")
+            raise DbcError(f"{where}: no {DATA_ID_ATTRIBUTE} attribute")
         crc = message.get_signal_by_name(CRC_SIGNAL)
         counter = message.get_signal_by_name(COUNTER_SIGNAL)
         if (crc.start, crc.length, crc.byte_order) != (0, 8 * CRC_BYTES, "little_endian") or \
                 (counter.start, counter.length) != (COUNTER_START_BIT, COUNTER_BITS):
-            raise InternalError(f"{where}: CRC or Counter is not where the E2E layout puts them")
+            raise DbcError(f"{where}: CRC or Counter is not where the E2E layout puts them")
         signals = tuple(_signal_layout(message.name, s) for s in message.signals
                         if s.name not in (CRC_SIGNAL, COUNTER_SIGNAL))
         layout = _Layout(name=message.name, frame_id=message.frame_id, data_id=int(attribute.value),
@@ -308,7 +307,7 @@ def _build_layouts(db: Database) -> tuple[dict[int, _Layout], dict[tuple[type, i
         for index in (range(1, MAX_FOLLOWERS + 1) if kind.per_follower else (None,)):
             layout = by_key.get((msg_type, index))
             if layout is None:
-                raise InternalError(f"{DBC_PATH.name}: missing {kind.dbc_name} for index {index}")
+                raise DbcError(f"{DBC_PATH.name}: missing {kind.dbc_name} for index {index}")
     return by_id, by_key
 
 

@@ -20,7 +20,7 @@ Counter: the sender adds 1 modulo 16 per frame on one ID (``can_dbc.Encoder`` do
 
 from __future__ import annotations
 
-from sdhl_runtime.errors import ConfigError
+from .errors import ConfigError
 
 CRC_POLY = 0x1021
 CRC_INIT = 0xFFFF

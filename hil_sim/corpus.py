@@ -54,7 +54,7 @@ import numpy as np
 
 from sdhl_runtime.config import SdhlConfig, spec_hash
 from sdhl_runtime.driver_model import interval_edges
-from sdhl_runtime.errors import ConfigError, SdhlError
+from sdhl_runtime.errors import PROJECT_ERRORS, ConfigError, SdhlError, exit_status
 from sdhl_runtime.state import MAX_ABS_ACCEL, MAX_GAP, MAX_SPEED, ControllerInput
 
 from .state_stream import PLAN_LENGTH, run_closed_loop, run_world
@@ -1268,9 +1268,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         return _run(args)
-    except SdhlError as exc:
+    except PROJECT_ERRORS as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return int(getattr(exc, "exit_code", 1))
+        return exit_status(exc)
 
 
 def _run(args: argparse.Namespace) -> int:

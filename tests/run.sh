@@ -15,6 +15,8 @@ if ! command -v aarch64-linux-gnu-gcc >/dev/null || ! command -v arm-none-eabi-g
     libc6-dev-arm64-cross qemu-user gcc-arm-none-eabi binutils-arm-none-eabi libnewlib-arm-none-eabi >/dev/null
 fi
 export SDHL_REQUIRE_TARGETS=1
+# The layer contracts of pyproject.toml ([tool.importlinter]; tests/test_layers.py runs them too).
+.venv/bin/lint-imports
 .venv/bin/sdhl generate
 .venv/bin/python -m pytest -q -m "not vcan" "$@"
 # The full state corpus (>= 10^6 closed-loop and kink-sweep states, every one solved, a sample against Clarabel,

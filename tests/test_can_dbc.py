@@ -42,7 +42,7 @@ from can_dbc import (
     decode,
     encode,
 )
-from sdhl_runtime.errors import ConfigError
+from can_dbc.errors import ConfigError
 
 DB = cantools.database.load_file(DBC_PATH, strict=True)
 FOLLOWERS = range(1, MAX_FOLLOWERS + 1)

@@ -183,12 +183,52 @@ def test_errors_survive_a_process_boundary():
     (before, unpickling ConfigError failed and the pool reported only that it was broken)."""
     import pickle
 
+    import can_dbc.errors
     from sdhl_runtime.errors import ConfigError, FrameError, InternalError, SolverError
 
     for err in (ConfigError("initial_speed", "no equilibrium"), FrameError("bad_crc", "0x1a2"), FrameError("stale"),
-                SolverError("library missing"), InternalError("gcc failed")):
+                SolverError("library missing"), InternalError("gcc failed"),
+                can_dbc.errors.ConfigError("max_delta", "must be in 1..127, got 0"),
+                can_dbc.errors.DbcError("sdhl.dbc: LeaderState has no E2EDataID attribute")):
         back = pickle.loads(pickle.dumps(err))
         assert type(back) is type(err) and str(back) == str(err) and vars(back) == vars(err)
+
+
+def test_the_can_layers_errors_are_the_runtimes(monkeypatch, capsys):
+    """can_dbc is a leaf with its own errors: the runtime reuses its FrameError (one class, whichever module it is
+    imported from) and derives its ConfigError from it; the CLI reports them as one line, exit status 2 (1 for a
+    broken DBC, which is a bug)."""
+    import types
+
+    import can_dbc
+    import can_dbc.errors
+    import sdhl_runtime
+    from sdhl_runtime import cli
+    from sdhl_runtime.errors import ConfigError, FrameError
+
+    assert FrameError is can_dbc.FrameError is can_dbc.errors.FrameError is sdhl_runtime.FrameError
+    assert issubclass(ConfigError, can_dbc.errors.ConfigError) and issubclass(ConfigError, sdhl_runtime.SdhlError)
+    with pytest.raises(FrameError, match="out_of_range"):
+        can_dbc.encode(can_dbc.LeaderState(speed=-1.0, accel=0.0), 0)
+
+    def fake(raised: Exception) -> types.ModuleType:
+        mod = types.ModuleType("sdhl_runtime.cli._fake")
+
+        def add_parser(sub):
+            p = sub.add_parser("fake")
+            p.set_defaults(func=lambda args: (_ for _ in ()).throw(raised))
+
+        mod.add_parser = add_parser  # type: ignore[attr-defined]
+        return mod
+
+    monkeypatch.setitem(cli.SUBCOMMANDS, "fake", "_fake")
+    for raised, status in ((can_dbc.errors.FrameError("bad_crc", "LeaderState"), 2),
+                           (can_dbc.errors.ConfigError("max_delta", "must be in 1..127"), 2),
+                           (can_dbc.errors.DbcError("sdhl.dbc: broken"), 1), (ConfigError("--x", "bad"), 2)):
+        monkeypatch.setitem(sys.modules, "sdhl_runtime.cli._fake", fake(raised))
+        assert cli.main(["fake"]) == status
+        err = capsys.readouterr().err
+        assert err == f"sdhl fake: error: {raised}\n"
 
 
 def test_evaluate_names_a_workers_bad_input_in_one_line(tmp_path):

@@ -12,7 +12,7 @@ import importlib
 import sys
 from typing import Sequence
 
-from ..errors import SdhlError
+from ..errors import PROJECT_ERRORS, exit_status
 
 # name -> module (relative to this package) that implements it
 SUBCOMMANDS: dict[str, str] = {
@@ -64,11 +64,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         return int(args.func(args) or 0)
-    except SdhlError as exc:
+    except PROJECT_ERRORS as exc:
         if args.debug:
             raise
         print(f"sdhl {args.command}: error: {exc}", file=sys.stderr)
-        return exc.exit_code
+        return exit_status(exc)
     except KeyboardInterrupt:
         print(f"sdhl {args.command}: interrupted", file=sys.stderr)
         return 130

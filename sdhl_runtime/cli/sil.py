@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..errors import ConfigError, SdhlError
+from ..errors import PROJECT_ERRORS, ConfigError
 from .common import add_build_dir, add_bus, add_driver_params, add_json, config_from_args, print_json, writable_dir
 
 DEFAULTS = {1: (2.0, 2.0), 2: (-6.0, 5.0)}  # case -> (accel, range)
@@ -109,7 +109,7 @@ def run_one(args: argparse.Namespace, controller: str, out: Path) -> dict[str, A
     update, close = _progress(sys.stderr.isatty() and args.duration >= 5, f"sil {controller}")
     try:
         result = sil.run(progress=update)
-    except SdhlError:
+    except PROJECT_ERRORS:
         if sil.result is not None and sil.result.metrics_json is not None:
             print(f"sdhl sil: the run ended early; partial results written to {out}", file=sys.stderr)
         raise
