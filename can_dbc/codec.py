@@ -1,9 +1,10 @@
 """Encode typed messages into E2E-protected CAN frames and decode them back, strictly.
 
-The DBC is the single source of the layout: at import, every message of ``sdhl.dbc`` is turned into a
-precomputed layout (shift, mask, sign, scale, raw bounds per signal) cached by frame ID and by
-``(message type, follower index)``, so the hot path does integer arithmetic only -- no cantools call and
-no look-up by name. All signals are little-endian (Intel), which the import checks.
+The codec reads the committed DBC (generated from the spec in ``can_dbc.generate``, the same file any tool
+decodes the traffic with): at import, every message of ``sdhl.dbc`` is turned into a precomputed layout (shift,
+mask, sign, scale, raw bounds per signal) cached by frame ID and by ``(message type, follower index)``, so the
+hot path does integer arithmetic only -- no cantools call and no look-up by name. All signals are little-endian
+(Intel), which the import checks.
 
 ``decode`` checks, in this order, and raises ``FrameError(reason, detail)`` on the first failure:
 ``error_frame``, ``remote_frame``, ``fd_frame`` (classic CAN only), ``extended_id`` (11-bit IDs only),
@@ -33,6 +34,7 @@ from .e2e import (
     e2e_crc,
 )
 from .errors import DbcError, FrameError
+from .generate import DBC_FILE, FAULT_SIGNALS, PLAN_COUNT_SIGNAL, PLAN_SIGNALS
 from .messages import (
     MAX_FOLLOWERS,
     PLAN_LENGTH,
@@ -53,7 +55,7 @@ from .messages import (
     VehicleState,
 )
 
-DBC_PATH: Path = Path(__file__).with_name("sdhl.dbc")
+DBC_PATH: Path = DBC_FILE
 FRAME_LENGTH = 8
 DATA_ID_ATTRIBUTE = "E2EDataID"
 CRC_SIGNAL = "CRC"
@@ -66,18 +68,11 @@ DECODE_REJECT_REASONS: tuple[str, ...] = (
 REJECT_REASONS: tuple[str, ...] = DECODE_REJECT_REASONS + COUNTER_REJECT_REASONS
 """Every reason a receiver can reject a frame for: ``decode``'s, then ``CounterMonitor``'s."""
 
-_FAULT_SIGNALS: tuple[tuple[Fault, str], ...] = (
-    (Fault.LEADER_LOST, "FaultLeaderLost"),
-    (Fault.PREDECESSOR_LOST, "FaultPredecessorLost"),
-    (Fault.EGO_LOST, "FaultEgoLost"),
-    (Fault.SOLVER_FAULT, "FaultSolver"),
-    (Fault.DEADLINE_MISS, "FaultDeadlineMiss"),
-    (Fault.FRAME_REJECTED, "FaultFrameRejected"),
-)
+_FAULT_SIGNALS = FAULT_SIGNALS
 # A plain int: ``~`` on an IntFlag complements only the defined bits, which would hide undefined ones.
 _ALL_FAULTS: int = sum(int(flag) for flag, _ in _FAULT_SIGNALS)
-_PLAN_COUNT_SIGNAL = "PlanCount"
-_PLAN_SIGNALS: tuple[str, ...] = tuple(f"PlanAccel{i}" for i in range(PLAN_LENGTH))
+_PLAN_COUNT_SIGNAL = PLAN_COUNT_SIGNAL
+_PLAN_SIGNALS = PLAN_SIGNALS
 
 SignalValues = dict[str, float]
 

@@ -569,3 +569,50 @@ def test_emergency_commands_and_plans_travel_and_decode_with_cantools_alone(acce
     assert DB.decode_message(plan.arbitration_id, plan.data)["PlanAccel1"] == pytest.approx(-9.0)
     for msg_type, sig in ((AccelCommand, "AccelDesired"), (VehiclePlan, "PlanAccel0")):
         assert signal(msg_type, sig).minimum <= -9.0
+
+
+# --- the DBC is generated ------------------------------------------------------------------------------------
+
+def test_committed_dbc_is_the_generated_one() -> None:
+    """sdhl.dbc is generated from one spec per message kind (python -m can_dbc.generate): a hand edit, or a spec
+    change without regenerating, fails here."""
+    from can_dbc.generate import dbc_text
+
+    assert DBC_PATH.read_bytes() == dbc_text().encode("utf-8"), "run: python -m can_dbc.generate"
+
+
+def test_generate_check_and_write(tmp_path) -> None:
+    from can_dbc.generate import main
+
+    out = tmp_path / "sdhl.dbc"
+    assert main(["--check", "--out", str(out)]) == 1  # missing
+    assert main(["--out", str(out)]) == 0
+    assert main(["--check", "--out", str(out)]) == 0 and out.read_bytes() == DBC_PATH.read_bytes()
+    out.write_bytes(out.read_bytes().replace(b"[0|80]", b"[0|81]", 1))
+    assert main(["--check", "--out", str(out)]) == 1
+
+
+def test_generator_rejects_a_layout_that_does_not_fit() -> None:
+    from can_dbc import generate as g
+
+    wide = g.Kind("Wide", 0x7F0, False, "LEADER", "too wide", (g.Sig("A", 32), g.Sig("B", 32)))
+    with pytest.raises(ValueError, match="past the 64 bits"):
+        g._expand(wide, None)
+    overlap = g.Kind("Overlap", 0x7F0, False, "LEADER", "overlap", (g.Sig("A", 12), g.Sig("B", 4, start=30)))
+    with pytest.raises(ValueError, match="overlaps"):
+        g._expand(overlap, None)
+    with pytest.raises(ValueError, match="double quote"):
+        g._expand(g.Kind("Quote", 0x7F0, False, "LEADER", 'a "quoted" word'), None)
+
+
+def test_every_kind_expands_to_the_codecs_frames() -> None:
+    """The spec and the codec agree on every frame: name, ID, sender and E2E data ID per follower."""
+    from can_dbc.generate import KINDS, messages
+
+    msgs = messages()
+    assert [m.frame_id for m in msgs] == list(can_dbc.frame_ids())
+    assert {m.name for m in msgs} == {can_dbc.message_name(i) for i in can_dbc.frame_ids()}
+    assert len(msgs) == sum(MAX_FOLLOWERS if k.per_follower else 1 for k in KINDS)
+    for m in DB.messages:
+        assert m.dbc.attributes["E2EDataID"].value == 0x4000 + m.frame_id
+        assert m.senders == [next(g.sender for g in msgs if g.name == m.name)]
