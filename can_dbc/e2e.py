@@ -20,6 +20,8 @@ Counter: the sender adds 1 modulo 16 per frame on one ID (``can_dbc.Encoder`` do
 
 from __future__ import annotations
 
+from binascii import crc_hqx
+
 from .errors import ConfigError
 
 CRC_POLY = 0x1021
@@ -35,25 +37,13 @@ COUNTER_JUMP = "counter_jump"
 COUNTER_REJECT_REASONS: tuple[str, ...] = (REPEATED_COUNTER, COUNTER_JUMP)
 
 
-def _make_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ CRC_POLY) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
+def crc16_ccitt_false(data: bytes | bytearray | memoryview, crc: int = CRC_INIT) -> int:
+    """CRC-16/CCITT-FALSE of ``data``, continuing from ``crc``.
 
-
-_TABLE = _make_table()
-
-
-def crc16_ccitt_false(data: bytes | bytearray, crc: int = CRC_INIT) -> int:
-    """CRC-16/CCITT-FALSE of ``data``, continuing from ``crc`` (table driven, MSB first)."""
-    table = _TABLE
-    for byte in data:
-        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ byte]
-    return crc
+    ``binascii.crc_hqx`` is this CRC (poly 0x1021, MSB first, no reflection, no final XOR) from a given start
+    value, in C: the profile's init 0xFFFF makes it CCITT-FALSE.
+    """
+    return crc_hqx(data, crc)
 
 
 def e2e_crc(frame_data: bytes | bytearray, data_id: int) -> int:
@@ -61,13 +51,8 @@ def e2e_crc(frame_data: bytes | bytearray, data_id: int) -> int:
 
     ``frame_data`` is the whole frame payload; the CRC bytes themselves are skipped, whatever they hold.
     """
-    table = _TABLE
-    crc = CRC_INIT
-    for byte in frame_data[CRC_BYTES:]:
-        crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ byte]
-    crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ (data_id & 0xFF)]
-    crc = ((crc << 8) & 0xFFFF) ^ table[(crc >> 8) ^ ((data_id >> 8) & 0xFF)]
-    return crc
+    crc = crc_hqx(memoryview(frame_data)[CRC_BYTES:], CRC_INIT)
+    return crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), crc)
 
 
 class CounterMonitor:

@@ -6,6 +6,7 @@ physical ranges the platoon needs (written down below, not read from the DBC).
 
 from __future__ import annotations
 
+import binascii
 import math
 from collections.abc import Callable
 from dataclasses import fields, replace
@@ -459,10 +460,39 @@ def test_messages_are_frozen_dataclasses_in_si_units() -> None:
 
 # --- E2E: CRC -------------------------------------------------------------------------------------------------
 
+def _crc_table() -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
+        table.append(crc & 0xFFFF)
+    return tuple(table)
+
+
+CRC_TABLE = _crc_table()
+
+
+def crc16_table(data: bytes, crc: int = 0xFFFF) -> int:
+    """The table-driven CRC-16/CCITT-FALSE the package used before ``binascii.crc_hqx`` (kept as a reference)."""
+    for byte in data:
+        crc = ((crc << 8) & 0xFFFF) ^ CRC_TABLE[(crc >> 8) ^ byte]
+    return crc
+
+
 def test_crc_check_value() -> None:
+    """The catalogue's check value of CRC-16/CCITT-FALSE, from the three implementations."""
     assert crc16_bitwise(b"123456789") == 0x29B1
+    assert crc16_table(b"123456789") == 0x29B1
     assert can_dbc.crc16_ccitt_false(b"123456789") == 0x29B1
     assert can_dbc.crc16_ccitt_false(b"") == 0xFFFF
+
+
+@given(data=st.binary(max_size=64), start=st.integers(0, 0xFFFF))
+def test_crc_hqx_equals_the_table_crc(data: bytes, start: int) -> None:
+    """binascii.crc_hqx from 0xFFFF is CRC-16/CCITT-FALSE: the same as the table version, from any start value."""
+    assert can_dbc.crc16_ccitt_false(data, start) == crc16_table(data, start) == binascii.crc_hqx(data, start)
+    assert can_dbc.crc16_ccitt_false(bytearray(data)) == crc16_table(data)
 
 
 @given(data=st.binary(max_size=64))
