@@ -2,7 +2,8 @@
 
 This package knows frames, not control: it turns typed messages in SI units into 8-byte classic CAN frames
 and back, and protects each frame AUTOSAR-E2E-profile-5 style (CRC-16/CCITT-FALSE over the payload and a
-16-bit data ID, plus a 4-bit rolling counter; exact definition in ``can_dbc.e2e``).
+16-bit data ID, plus an 8-bit rolling counter in byte 2; exact definition in ``can_dbc.e2e``). The DBC is
+generated from one spec per message kind (``python -m can_dbc.generate``).
 
 Frame IDs (11 bit; follower k = 1..8; the DBC's global comment says the same)::
 
@@ -17,7 +18,7 @@ E2E data ID of every message: ``0x4000 + frame ID`` (DBC attribute ``E2EDataID``
 Sender: ``Encoder().encode(msg) -> can.Message``. Receiver::
 
     decoded = decode(frame)                       # can_dbc.FrameError(reason) on a bad frame
-    problem = monitor.check(decoded.frame_id, decoded.counter)   # None, "repeated_counter", "counter_jump"
+    problem = monitor.check(decoded.frame_id, decoded.counter)   # None or one of COUNTER_REJECT_REASONS
 
 Any tool can decode the traffic with cantools alone: ``cantools.database.load_file(DBC_PATH)``.
 """

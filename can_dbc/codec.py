@@ -10,7 +10,8 @@ hot path does integer arithmetic only -- no cantools call and no look-up by name
 ``error_frame``, ``remote_frame``, ``fd_frame`` (classic CAN only), ``extended_id`` (11-bit IDs only),
 ``unknown_id``, ``wrong_length`` (DLC and data length must both be 8), ``bad_crc``, ``out_of_range`` (a raw
 value outside the DBC ``[min, max]``; cantools itself does not check this on decode). The counter is
-returned, not judged: feed it to a ``CounterMonitor``, which adds ``repeated_counter`` and ``counter_jump``.
+returned, not judged: feed it to a ``CounterMonitor``, which adds ``repeated_counter``, ``counter_jump`` and
+``old_counter``.
 """
 
 from __future__ import annotations
@@ -335,7 +336,7 @@ def frame_ids() -> tuple[int, ...]:
 
 
 def encode(msg: PlatoonMessage, counter: int) -> can.Message:
-    """Pack ``msg`` with E2E ``counter`` (0..15) into an 8-byte classic CAN frame.
+    """Pack ``msg`` with E2E ``counter`` (0..255) into an 8-byte classic CAN frame.
 
     Raises ``FrameError("out_of_range", detail)`` for a value outside its DBC ``[min, max]`` (NaN and inf
     included), an unknown follower index, a too long plan or a bad counter; values are rounded to the
@@ -406,7 +407,7 @@ def decode(frame: can.Message) -> Decoded:
 
 
 class Encoder:
-    """Sender helper: one rolling E2E counter per frame ID, starting at ``start`` and advancing +1 mod 16 per
+    """Sender helper: one rolling E2E counter per frame ID, starting at ``start`` and advancing +1 mod 256 per
     frame actually encoded (a message rejected by ``encode`` does not consume a counter value, so the receiver
     does not see a jump)."""
 

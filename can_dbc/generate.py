@@ -18,6 +18,7 @@ work when the committed DBC is broken or stale (the codec, which loads that file
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from dataclasses import dataclass, field
 from decimal import Decimal
@@ -51,7 +52,7 @@ class Sig:
     """One data signal: ``length`` bits, physical value = raw * scale + offset, in ``[minimum, maximum]``.
 
     Numbers are decimal strings, written to the DBC as given. ``minimum``/``maximum`` default to the full raw
-    range. ``start`` (rarely needed) places the signal at a given bit instead of right after the previous one.
+    range.
     """
 
     name: str
@@ -64,7 +65,6 @@ class Sig:
     unit: str = ""
     comment: str = ""
     choices: tuple[tuple[int, str], ...] = ()
-    start: int | None = None
 
 
 @dataclass(frozen=True)
@@ -86,6 +86,9 @@ class Kind:
 _MODE = Sig("Mode", 4, maximum=str(max(Mode)), choices=tuple((int(m), m.name) for m in Mode),
             comment="Controller mode: 0 SDHL (scenario-tree MPC), 1 ACC (own radar, larger gap), 2 STOP "
                     "(controlled stop).")
+# The heartbeat is the one message the 8-bit E2E counter left short of room (it needed 44 data bits, 40 remain):
+# its mode takes the 2 bits three modes need, and its counts 11 bits (HEARTBEAT_COUNT_MAX) instead of 12.
+_MODE_2BIT = dataclasses.replace(_MODE, length=2)
 _SPEED = Sig("Speed", 13, scale="0.01", minimum="0", maximum="80", unit="m/s",
              comment="Longitudinal speed of {who}.")
 _ACCEL = Sig("Accel", 12, signed=True, scale="0.01", minimum="-20", maximum="20", unit="m/s^2",
@@ -154,13 +157,13 @@ KINDS: tuple[Kind, ...] = (
                         "PlanAccel0 is the command applied now).") for i, name in enumerate(PLAN_SIGNALS)))),
     Kind("ControllerStatus", 0x160, True, "CTRL", "Controller status of follower {k}.",
          (_MODE, *(_flag(name, _FAULT_COMMENTS[flag]) for flag, name in FAULT_SIGNALS),
-          Sig("SolveTime", 20, maximum="1000000", unit="us", start=32,
+          Sig("SolveTime", 20, maximum="1000000", unit="us",
               comment="Wall time of the last control step's solve."))),
     Kind("NodeHeartbeat", 0x170, True, "CTRL",
          "Heartbeat of follower {k}'s controller process (sdhl node), once per control period after its command: "
          "mode, solver status, scheduling and running counts since the process started (counts saturate at "
          f"{HEARTBEAT_COUNT_MAX}).",
-         (_MODE,
+         (_MODE_2BIT,
           Sig("SolverStatus", 2, maximum=str(max(SolverStatus)), choices=tuple((int(s), s.name) for s in SolverStatus),
               comment="Last step's solver: 0 OK, 1 FAILED (failed, too slow or unusable plan), 2 NOT_RUN (a "
                       "fallback mode that needs no solve)."),
@@ -223,10 +226,7 @@ def _expand(kind: Kind, k: int | None) -> _Message:
                       _COUNTER_COMMENT))
     placed, bit = [], DATA_START_BIT
     for sig in kind.signals:
-        start = bit if sig.start is None else sig.start
-        if start < bit:
-            raise ValueError(f"{name}.{sig.name}: start {start} overlaps the signal before it (ends at {bit})")
-        bit = start + sig.length
+        start, bit = bit, bit + sig.length
         if bit > FRAME_BITS:
             raise ValueError(f"{name}.{sig.name}: ends at bit {bit}, past the {FRAME_BITS} bits of a classic frame")
         placed.append(_Placed(sig, start, text(sig.comment)))

@@ -144,8 +144,9 @@ class ControllerStatus:
     solve_time_us: int
 
 
-HEARTBEAT_COUNT_MAX = 4095
-"""The heartbeat's counters are 12 bits: a sender saturates them there (``encode`` rejects anything larger)."""
+HEARTBEAT_COUNT_MAX = 2047
+"""The heartbeat's counters are 11 bits (12 before the E2E counter grew to 8 bits): a sender saturates them there
+(``encode`` rejects anything larger)."""
 
 
 @dataclass(frozen=True, slots=True)

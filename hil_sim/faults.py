@@ -392,7 +392,7 @@ BUILTIN: tuple[dict[str, Any], ...] = (
     {"name": "duplicate", "description": "Half of follower 1's sensor frames are sent twice.",
      "faults": [{"kind": "duplicate", "messages": ["EgoSensors_1"], "start": 10.0, "end": 30.0, "p": 0.5}]},
     {"name": "replay", "description": "Every leader frame is followed by the one from 1.3 s earlier (13 periods: "
-                                      "its counter is 3 ahead, which the counter check accepts).",
+                                      "its counter is 13 behind, which the counter check rejects).",
      "faults": [{"kind": "replay", "messages": ["Leader*"], "start": 10.0, "end": 30.0, "age": 1.3}]},
     {"name": "corrupt", "description": "A bit flipped in 20 % of follower 2's sensor frames.",
      "faults": [{"kind": "corrupt", "messages": ["EgoSensors_2"], "start": 10.0, "end": 30.0, "p": 0.2,

@@ -326,7 +326,8 @@ class ControllerNode:
         else:
             state = "fresh"
         if state == "lost" and group not in self._lost_groups:
-            # a 4-bit counter cannot span an outage: the first frame after it starts a fresh count
+            # the sender's counter may be anywhere after an outage (a restart begins at 0 again): the first frame
+            # after it starts a fresh count
             for fid in self._ids_by_group[group]:
                 self.monitor.reset(fid)
                 self._last_counter.pop(fid, None)

@@ -152,11 +152,11 @@ MESSAGES: dict[type, st.SearchStrategy] = {
     ControllerStatus: st.builds(ControllerStatus, index=index, mode=modes, faults=faults,
                                 solve_time_us=st.integers(0, int(signal(ControllerStatus, "SolveTime").maximum))),
     NodeHeartbeat: st.builds(NodeHeartbeat, index=index, mode=modes, solver_status=st.sampled_from(list(SolverStatus)),
-                             deadline_misses=st.integers(0, 4095), rejected_frames=st.integers(0, 4095),
-                             bus_errors=st.integers(0, 4095), realtime=st.booleans(), memory_locked=st.booleans()),
+                             deadline_misses=st.integers(0, 2047), rejected_frames=st.integers(0, 2047),
+                             bus_errors=st.integers(0, 2047), realtime=st.booleans(), memory_locked=st.booleans()),
 }
 any_message = st.one_of(*MESSAGES.values())
-counters = st.integers(0, 15)
+counters = st.integers(0, 255)
 
 
 def index_of(msg) -> int | None:
@@ -189,7 +189,7 @@ def test_dbc_loads_strictly_with_the_documented_layout() -> None:
         assert m.length == 8 and not m.is_extended_frame and not m.is_fd
         crc, counter = m.get_signal_by_name("CRC"), m.get_signal_by_name("Counter")
         assert (crc.start, crc.length, crc.byte_order, crc.is_signed) == (0, 16, "little_endian", False)
-        assert (counter.start, counter.length, counter.is_signed) == (16, 4, False)
+        assert (counter.start, counter.length, counter.is_signed) == (16, 8, False)  # byte 2, as in profile 5
         assert m.dbc.attributes["E2EDataID"].value == DATA_ID_TAG + m.frame_id
         assert m.comment and all(s.comment for s in m.signals)
         assert sum(s.length for s in m.signals) <= 64
@@ -254,10 +254,11 @@ def test_cantools_agrees_with_our_codec(msg, counter: int) -> None:
 
 
 def test_known_frame_bytes() -> None:
-    # One frame worked out by hand: speed 25.3 m/s -> raw 2530 at bit 20, accel -1.23 -> raw -123 (12 bit) at
-    # bit 33, gap 17.5 m -> raw 1750 at bit 45, counter 15 at bit 16.
-    frame = encode(EgoSensors(index=8, speed=25.3, accel=-1.23, radar_gap=17.5), 15)
-    word = (15 << 16) | (2530 << 20) | (((-123) & 0xFFF) << 33) | (1750 << 45)
+    # One frame worked out by hand: counter 201 in byte 2, speed 25.3 m/s -> raw 2530 at bit 24, accel -1.23 ->
+    # raw -123 (12 bit) at bit 37, gap 17.5 m -> raw 1750 at bit 49 (the largest payload: it ends at bit 63).
+    frame = encode(EgoSensors(index=8, speed=25.3, accel=-1.23, radar_gap=17.5), 201)
+    word = (201 << 16) | (2530 << 24) | (((-123) & 0xFFF) << 37) | (1750 << 49)
+    assert frame.data[2] == 201
     body = word.to_bytes(8, "little")[2:]
     assert frame.arbitration_id == 0x118
     assert bytes(frame.data[2:]) == body
@@ -319,7 +320,7 @@ def test_random_payload_with_valid_crc_is_decoded_or_out_of_range(frame_id: int,
         assert any(not (round((s.minimum - s.offset) / s.scale) <= raw[s.name]
                         <= round((s.maximum - s.offset) / s.scale)) for s in message.signals)
     else:
-        assert decoded.counter == body[0] & 0x0F
+        assert decoded.counter == body[0]
         assert DB.get_message_by_frame_id(frame_id).name == decoded.name
 
 
@@ -403,7 +404,7 @@ def test_encode_rejects_out_of_range_values(msg, counter: int) -> None:
 @pytest.mark.parametrize("make", [
     lambda: encode(VehicleState(index=0, speed=1.0, accel=0.0), 0),
     lambda: encode(VehicleState(index=MAX_FOLLOWERS + 1, speed=1.0, accel=0.0), 0),
-    lambda: encode(LeaderState(speed=1.0, accel=0.0), 16),
+    lambda: encode(LeaderState(speed=1.0, accel=0.0), 256),
     lambda: encode(LeaderState(speed=1.0, accel=0.0), -1),
     lambda: encode(VehiclePlan(index=1, accels=(0.0,) * (PLAN_LENGTH + 1)), 0),
     lambda: encode(VehiclePlan(index=1, accels=(0.0, math.nan)), 0),
@@ -419,19 +420,20 @@ def test_encode_rejects_bad_messages(make: Callable[[], can.Message]) -> None:
 
 
 def test_heartbeat_known_bits_and_cantools_names() -> None:
-    # Worked out by hand: mode STOP (2) at bit 20, solver FAILED (1) at 24, realtime at 26, 17 misses at 28,
-    # 300 rejections at 40, 4095 bus errors at 52.
+    # Worked out by hand: counter 9 in byte 2, mode STOP (2, 2 bits) at bit 24, solver FAILED (1) at 26, realtime
+    # at 28, 17 misses at 30, 300 rejections at 41, 2047 bus errors at 52 (11 bits each; bit 63 is spare).
     frame = encode(NodeHeartbeat(index=2, mode=Mode.STOP, solver_status=SolverStatus.FAILED, deadline_misses=17,
-                                 rejected_frames=300, bus_errors=4095, realtime=True, memory_locked=False), 9)
-    word = (9 << 16) | (2 << 20) | (1 << 24) | (1 << 26) | (17 << 28) | (300 << 40) | (4095 << 52)
+                                 rejected_frames=300, bus_errors=2047, realtime=True, memory_locked=False), 9)
+    word = (9 << 16) | (2 << 24) | (1 << 26) | (1 << 28) | (17 << 30) | (300 << 41) | (2047 << 52)
+    assert can_dbc.HEARTBEAT_COUNT_MAX == 2047
     assert frame.arbitration_id == 0x172
     assert bytes(frame.data[2:]) == word.to_bytes(8, "little")[2:]
     named = DB.decode_message(0x172, frame.data)  # cantools alone gives the value tables' names
     assert (named["Mode"], named["SolverStatus"]) == ("STOP", "FAILED")
     assert dict(signal(NodeHeartbeat, "SolverStatus").choices) == {int(s): s.name for s in SolverStatus}
-    # a sender must saturate its counts: one past the 12-bit maximum is refused, not wrapped
+    # a sender must saturate its counts: one past the 11-bit maximum is refused, not wrapped
     with pytest.raises(FrameError) as info:
-        encode(NodeHeartbeat(index=1, mode=Mode.SDHL, solver_status=SolverStatus.OK, deadline_misses=4096,
+        encode(NodeHeartbeat(index=1, mode=Mode.SDHL, solver_status=SolverStatus.OK, deadline_misses=2048,
                              rejected_frames=0, bus_errors=0), 0)
     assert info.value.reason == "out_of_range"
 
@@ -515,7 +517,7 @@ def test_counter_monitor_basics() -> None:
     assert mon.check(0x100, 8) == "repeated_counter"
     assert mon.check(0x100, 9) is None           # a repeat does not move the reference
     assert mon.check(0x100, 11) == "counter_jump"
-    assert mon.check(0x100, 12) is None          # re-synced to 11 after the jump
+    assert mon.check(0x100, 12) is None          # follows the rejected 11: re-synced to the sender
     assert mon.check(0x101, 3) is None           # ids are independent
     assert mon.check(0x101, 4) is None
     mon.reset(0x100)
@@ -524,34 +526,87 @@ def test_counter_monitor_basics() -> None:
     assert mon.check(0x101, 0) is None
 
 
-def test_counter_wraps_15_to_0() -> None:
+def test_counter_wraps_255_to_0() -> None:
     mon = CounterMonitor()
-    for c in [13, 14, 15, 0, 1]:
+    for c in [253, 254, 255, 0, 1]:
         assert mon.check(0x1A1, c) is None
-    assert mon.check(0x1A1, 0) == "counter_jump"  # 1 -> 0 is 15 steps ahead, i.e. an old frame
+    assert mon.check(0x1A1, 0) == "old_counter"  # 1 -> 0 is one step behind: an old frame
+    assert mon.check(0x1A1, 2) is None            # the stream goes on from 1, not from the old frame
+    assert can_dbc.COUNTER_MODULO == 256
 
 
 def test_counter_max_delta() -> None:
     mon = CounterMonitor(max_delta=3)
-    assert mon.check(1, 14) is None
-    assert mon.check(1, 1) is None                # 14 -> 1 is +3 across the wrap
+    assert mon.check(1, 254) is None
+    assert mon.check(1, 1) is None                # 254 -> 1 is +3 across the wrap
     assert mon.check(1, 5) == "counter_jump"      # +4
-    assert mon.check(1, 5) == "repeated_counter"
-    assert mon.check(1, 6) is None
-    for bad in (0, 15, 16):
+    assert mon.check(1, 5) == "counter_jump"      # still +4 from the last accepted 1 (a rejected frame is no
+    assert mon.check(1, 6) is None                # reference, only a candidate: 6 follows it, so re-synced)
+    assert mon.check(1, 6) == "repeated_counter"
+    assert mon.check(1, 6 + 127) == "counter_jump"  # the farthest ahead
+    assert mon.check(1, 7) is None                  # the genuine stream goes on from 6
+    assert mon.check(1, 7 + 128) == "old_counter"   # half the circle: behind
+    for bad in (0, 128, 255, 256):
         with pytest.raises(ConfigError):
             CounterMonitor(max_delta=bad)
+    assert CounterMonitor(max_delta=127).max_delta == 127
 
 
-@given(start=counters, steps=st.lists(st.integers(1, 14), min_size=1, max_size=60), max_delta=st.integers(1, 14))
+@given(start=counters, steps=st.lists(st.integers(1, 127), min_size=1, max_size=60), max_delta=st.integers(1, 127))
 def test_counter_monitor_property(start: int, steps: list[int], max_delta: int) -> None:
+    """A sender that only loses frames: each frame is accepted or a jump, the frame right after a jump is
+    accepted, and nothing is ever taken for an old frame."""
     mon = CounterMonitor(max_delta=max_delta)
     assert mon.check(9, start) is None
     counter = start
     for step in steps:
-        counter = (counter + step) % 16
+        counter = (counter + step) % 256
         assert mon.check(9, counter) == (None if step <= max_delta else "counter_jump")
-        assert mon.check(9, counter) == "repeated_counter"
+        assert mon.check(9, counter) == ("repeated_counter" if step <= max_delta else "counter_jump")
+        counter = (counter + 1) % 256
+        assert mon.check(9, counter) is None  # after a jump: follows it, re-synced
+
+
+@pytest.mark.parametrize("age", [1, 2, 3, 13, 14, 15, 16, 17, 100, 128, 129, 200, 252])
+def test_replay_of_an_old_frame_within_256_periods_is_rejected(age: int) -> None:
+    """Every genuine frame followed by the genuine frame of ``age`` periods earlier (the fault campaign's replay
+    class, 1.3 s = 13 periods): each replay is rejected and each genuine frame accepted, with the node's
+    ``max_delta = 3``. The 4-bit counter accepted 13..15 (its counter looked 1..3 ahead) and 29..31 etc."""
+    enc, mon = Encoder(start=250), CounterMonitor(max_delta=3)  # the stream wraps during the test
+    sent = [decode(enc.encode(LeaderState(speed=20.0, accel=0.0))) for _ in range(age + 300)]
+    reasons = []
+    for t in range(age, len(sent)):
+        assert mon.check(sent[t].frame_id, sent[t].counter) is None, f"genuine frame {t} rejected"
+        reasons.append(mon.check(sent[t].frame_id, sent[t - age].counter))
+    assert None not in reasons
+    assert set(reasons) == {"old_counter" if age <= 128 else "counter_jump"}
+
+
+@pytest.mark.parametrize("age", [253, 254, 255, 256])
+def test_what_the_8_bit_counter_cannot_tell(age: int) -> None:
+    """The window that remains: a frame 253..255 periods old (25.3 to 25.5 s at 10 Hz) looks 1..3 frames ahead and
+    is accepted (the plausibility checks have to catch it); 256 periods old, it repeats the counter."""
+    enc, mon = Encoder(), CounterMonitor(max_delta=3)
+    sent = [decode(enc.encode(LeaderState(speed=20.0, accel=0.0))) for _ in range(age + 1)]
+    assert mon.check(sent[age].frame_id, sent[age].counter) is None
+    assert mon.check(sent[0].frame_id, sent[0].counter) == (None if age < 256 else "repeated_counter")
+
+
+def test_reordered_frames_cost_one_rejection_each() -> None:
+    """Jitter: frame 2 overtakes frame 1. 1 is then old and rejected; 3 follows 2, so the stream is not lost."""
+    mon = CounterMonitor(max_delta=3)
+    assert [mon.check(5, c) for c in (0, 2, 1, 3, 4, 6, 5, 7)] == \
+        [None, None, "old_counter", None, None, None, "old_counter", None]
+
+
+def test_a_restarted_sender_is_followed_after_two_frames() -> None:
+    """A sender that restarts from 0 looks old (or far ahead); its second frame follows the first: re-synced."""
+    mon = CounterMonitor(max_delta=3)
+    for c in range(40, 60):
+        assert mon.check(7, c) is None
+    assert mon.check(7, 0) == "old_counter"
+    assert mon.check(7, 1) is None
+    assert mon.check(7, 2) is None
 
 
 def test_encoder_rolls_counters_per_id() -> None:
@@ -559,24 +614,25 @@ def test_encoder_rolls_counters_per_id() -> None:
     mon = CounterMonitor()
     lead = LeaderState(speed=10.0, accel=0.0)
     seen = []
-    for _ in range(40):
+    for _ in range(600):
         d = decode(enc.encode(lead))
         assert mon.check(d.frame_id, d.counter) is None
         seen.append(d.counter)
-    assert seen == [i % 16 for i in range(40)]
+    assert seen == [i % 256 for i in range(600)]  # wraps 255 -> 0 twice
     assert decode(enc.encode(VehicleState(index=2, speed=1.0, accel=0.0))).counter == 0  # its own counter
     assert decode(enc.encode(VehicleState(index=3, speed=1.0, accel=0.0))).counter == 0
     with pytest.raises(FrameError):
         enc.encode(LeaderState(speed=math.nan, accel=0.0))
     d = decode(enc.encode(lead))                    # the rejected message did not consume a counter value
-    assert d.counter == 40 % 16 and mon.check(d.frame_id, d.counter) is None
+    assert d.counter == 600 % 256 and mon.check(d.frame_id, d.counter) is None
     enc.reset()
     assert decode(enc.encode(lead)).counter == 0
 
 
 def test_reject_reasons_are_listed_once() -> None:
     assert len(set(REJECT_REASONS)) == len(REJECT_REASONS)
-    assert set(REJECT_REASONS) == set(can_dbc.DECODE_REJECT_REASONS) | {"repeated_counter", "counter_jump"}
+    assert set(REJECT_REASONS) == set(can_dbc.DECODE_REJECT_REASONS) | {"repeated_counter", "counter_jump",
+                                                                         "old_counter"}
 
 
 def test_decoded_message_keeps_enum_types() -> None:
@@ -623,14 +679,12 @@ def test_generate_check_and_write(tmp_path) -> None:
 
 
 def test_generator_rejects_a_layout_that_does_not_fit() -> None:
+    """Data signals are packed after the E2E header; 40 bits remain with the 8-bit counter."""
     from can_dbc import generate as g
 
     wide = g.Kind("Wide", 0x7F0, False, "LEADER", "too wide", (g.Sig("A", 32), g.Sig("B", 32)))
     with pytest.raises(ValueError, match="past the 64 bits"):
         g._expand(wide, None)
-    overlap = g.Kind("Overlap", 0x7F0, False, "LEADER", "overlap", (g.Sig("A", 12), g.Sig("B", 4, start=30)))
-    with pytest.raises(ValueError, match="overlaps"):
-        g._expand(overlap, None)
     with pytest.raises(ValueError, match="double quote"):
         g._expand(g.Kind("Quote", 0x7F0, False, "LEADER", 'a "quoted" word'), None)
 

@@ -147,7 +147,7 @@ def test_delay_delivers_whole_and_fractional_periods_later_in_order():
     steps = [n for n, _ in got]
     counters = [can_dbc.decode(m).counter for _, m in got]
     assert steps[:3] == [2, 3, 4]  # sent at step 0 with 1.5 periods of delay: arrives in step 2
-    assert counters == [i % 16 for i in range(len(counters))]  # in order, none lost
+    assert counters == [i % can_dbc.COUNTER_MODULO for i in range(len(counters))]  # in order, none lost
     assert inj.onset == [0.0] and inj.counts[0]["delayed"] == 20
 
 
@@ -157,7 +157,8 @@ def test_jitter_is_seeded_and_reorders():
     b = [can_dbc.decode(m).counter for _, m in _inject(spec, 60, seed=3)[1]]
     c = [can_dbc.decode(m).counter for _, m in _inject(spec, 60, seed=4)[1]]
     assert a == b and a != c
-    assert any(x > y for x, y in zip(a, a[1:]) if (x - y) % 16 < 8)  # some frame overtook an older one
+    # some frame overtook an older one
+    assert any(0 < (x - y) % can_dbc.COUNTER_MODULO < can_dbc.COUNTER_MODULO // 2 for x, y in zip(a, a[1:]))
 
 
 def test_spoof_and_stuck_frames_carry_valid_e2e_and_the_genuine_counter():
@@ -173,13 +174,13 @@ def test_spoof_and_stuck_frames_carry_valid_e2e_and_the_genuine_counter():
     _, stuck = _inject({"kind": "stuck", "messages": ["LeaderState"], "start": 0.5})
     decoded = [can_dbc.decode(m) for _, m in stuck]
     assert {d.message for d in decoded[5:]} == {decoded[5].message}
-    assert [d.counter for d in decoded] == [n % 16 for n in range(20)]
+    assert [d.counter for d in decoded] == [n % can_dbc.COUNTER_MODULO for n in range(20)]
 
 
 def test_replay_sends_the_frame_from_age_seconds_before():
     _, got = _inject({"kind": "replay", "messages": ["LeaderState"], "start": 1.5, "age": 1.3})
     replays = [(n, can_dbc.decode(m)) for i, (n, m) in enumerate(got) if i and got[i - 1][0] == n]
-    assert replays and all(d.counter == (n - 13) % 16 for n, d in replays)
+    assert replays and all(d.counter == (n - 13) % can_dbc.COUNTER_MODULO for n, d in replays)
 
 
 def test_corrupt_flips_exactly_the_given_number_of_bits():

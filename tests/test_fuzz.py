@@ -202,7 +202,7 @@ def test_node_fuzz_forty_thousand_frames(build_dir):
         seen["frames"] += 1
         history.append(f)
         if f.arbitration_id in IDS and len(f.data) == 8:
-            next_counter[f.arbitration_id] = ((f.data[2] & 0xF) + 1) % 16
+            next_counter[f.arbitration_id] = (f.data[2] + 1) % can_dbc.COUNTER_MODULO  # the counter is byte 2
 
     @fuzz(100)
     @given(node_batches())

@@ -204,7 +204,7 @@ def test_ten_thousand_random_frames_never_raise_and_are_all_accounted(build_dir)
     for i in range(10_000):
         kind = rnd.random()
         if kind < 0.25:
-            msg = rnd.choice(valid)  # replays: accepted once, then repeated or jumping counters
+            msg = rnd.choice(valid)  # replays: accepted once, then repeated, old or jumping counters
         elif kind < 0.5:
             f = rnd.choice(valid)
             data = bytearray(f.data)
