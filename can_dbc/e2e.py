@@ -60,8 +60,7 @@ def e2e_crc(frame_data: bytes | bytearray, data_id: int) -> int:
 
     ``frame_data`` is the whole frame payload; the CRC bytes themselves are skipped, whatever they hold.
     """
-    crc = crc_hqx(memoryview(frame_data)[CRC_BYTES:], CRC_INIT)
-    return crc_hqx(bytes((data_id & 0xFF, (data_id >> 8) & 0xFF)), crc)
+    return crc_hqx(data_id.to_bytes(2, "little"), crc_hqx(frame_data[CRC_BYTES:], CRC_INIT))
 
 
 class CounterMonitor:
