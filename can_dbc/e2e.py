@@ -29,7 +29,6 @@ from binascii import crc_hqx
 
 from .errors import ConfigError
 
-CRC_POLY = 0x1021
 CRC_INIT = 0xFFFF
 CRC_BYTES = 2
 """The CRC occupies bytes ``0 .. CRC_BYTES - 1``; the CRC covers the bytes after it."""
