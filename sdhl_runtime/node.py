@@ -94,6 +94,10 @@ _SOLVE_TIME_MAX_US = 1_000_000
 _LAG_MOVED = 0.02
 _LAG_EXCITED = 1.0
 _LAG_AGREE = 0.3
+# Before the monitor has an estimate (its instrument is the previous step's regressor, so it needs two excited
+# steps), a single step whose command is this far from the measured acceleration (m/s^2) is evidence on its own:
+# its own lag, if the car is moving (docs/safety.md, "The first excited step").
+_LAG_FIRST_EXCITED = 3.0
 _COMMAND_DECIMALS = 2  # AccelDesired's step in sdhl.dbc is 0.01 m/s^2: what the actuator receives
 _COMMAND_RESOLUTION = 10.0 ** -_COMMAND_DECIMALS
 # Half the 0.01 step of Speed, Accel, RadarGap and RadarRangeRate in sdhl.dbc: the safety layer takes each sensor value
@@ -583,22 +587,29 @@ class ControllerNode:
             # a plant slower than the model, once identified, is what the layer certifies against (docs/safety.md);
             # an actuator that does not respond at all (rho >= 1: no finite lag) is the monitor's alarm, not a lag
             tau = self.safety.assume_lag(self.lag_tracker.update(
-                self._lag_evidence(old.accel, new.accel, self.last_command)))
+                self._lag_evidence(old.accel, new.accel, self.last_command, min(old.speed, new.speed))))
             if tau > self.stats.safety_assumed_lag:
                 self.stats.safety_assumed_lag = tau
 
-    def _lag_evidence(self, a_then: float, a_now: float, command: float) -> float | None:
-        """The monitor's lag estimate, if this step supports it: the measured acceleration moved (a frozen sensor
-        is not a slow actuator), the step was excited (``|a - u|`` >= 1 m/s^2), and the step's own lag agrees
-        with the estimate within 30 % (the monitor's memory may still hold data from before a fault)."""
+    def _lag_evidence(self, a_then: float, a_now: float, command: float, speed: float = math.inf) -> float | None:
+        """The lag this step supports, or None. The step must have moved the measured acceleration (a frozen sensor
+        is not a slow actuator) and be excited (``|a - u|`` >= 1 m/s^2). Then: the monitor's estimate, if the
+        step's own lag agrees with it within 30 % (the monitor's memory may still hold data from before a fault);
+        before the monitor has one, the step's own lag, if the step is strongly excited (``|a - u|`` >= 3 m/s^2)
+        and the car moves (at rest the measured acceleration is 0 whatever the actuator does). The first step of
+        a hard brake then identifies the lag one period before the monitor can, which is the period that decides
+        an emergency stop behind a predecessor braking at -8 m/s^2 (docs/safety.md)."""
         est = self.actuator_monitor.tau_estimate
         x, y = a_then - command, a_now - command
-        if est is None or abs(a_now - a_then) < _LAG_MOVED or abs(x) < _LAG_EXCITED:
+        if abs(a_now - a_then) < _LAG_MOVED or abs(x) < _LAG_EXCITED:
             return None
         rho = y / x
         if not 0.0 < rho < 1.0:
             return None
         tau = -self.config.vehicle.dt / math.log(rho)
+        if est is None:
+            first = abs(x) >= _LAG_FIRST_EXCITED and speed >= self.actuator_monitor.limits.min_speed
+            return tau if first else None
         return est if abs(tau - est) <= _LAG_AGREE * est else None
 
     @property

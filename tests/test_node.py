@@ -681,3 +681,21 @@ def test_a_frozen_acceleration_sensor_is_not_taken_for_a_slow_actuator(build_dir
     assert node._lag_evidence(-4.5, -4.6, -5.0) is None  # noqa: SLF001 - |a - u| < 1 m/s^2: not excited
     fast = u + (a - u) * math.exp(-0.1 / 0.3)
     assert node._lag_evidence(a, fast, u) is None  # noqa: SLF001 - this step says 0.3 s, the estimate 0.8 s
+
+
+def test_the_first_hard_step_identifies_a_slow_lag_before_the_monitor_can(build_dir):
+    """Before the monitor has an estimate (it needs two excited steps), one step whose command is >= 3 m/s^2 from the
+    measured acceleration, with the car moving, is evidence on its own: its own lag. That is one period earlier,
+    the period that decides an emergency stop behind a -8 m/s^2 predecessor on a 0.8 s actuator (docs/safety.md)."""
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    assert node.actuator_monitor.tau_estimate is None
+    rho = math.exp(-0.1 / 0.8)
+    a, u = 0.0, -5.0
+    a_next = u + (a - u) * rho
+    assert node._lag_evidence(a, a_next, u, 17.0) == pytest.approx(0.8)  # noqa: SLF001 - the step's own lag
+    assert node._lag_evidence(a, a_next, u, 0.5) is None  # noqa: SLF001 - at rest the measured accel says nothing
+    assert node._lag_evidence(a, a, u, 17.0) is None  # noqa: SLF001 - frozen
+    u2 = -2.0  # |a - u| = 2 m/s^2: enough for the monitor's estimate to count, not for a single step
+    assert node._lag_evidence(a, u2 + (a - u2) * rho, u2, 17.0) is None  # noqa: SLF001
+    tracker = node.lag_tracker
+    assert tracker.update(node._lag_evidence(a, a_next, u, 17.0)) == pytest.approx(0.85)  # noqa: SLF001
