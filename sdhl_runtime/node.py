@@ -200,7 +200,8 @@ class ControllerNode:
         self.jerk_limit = jerk_limit or JerkLimit()
         vehicle = self.config.vehicle
         if isinstance(safety, bool):
-            params = SafetyParams.from_config(self.config, dt=self.timing.period_ns / 1e9)
+            params = SafetyParams.from_config(self.config, dt=self.timing.period_ns / 1e9,
+                                              sensor_step=2.0 * _SENSOR_HALF_STEP)
             self.safety: SafetyLayer | None = SafetyLayer(params) if safety else None
         elif isinstance(safety, SafetyParams):
             self.safety = SafetyLayer(safety)

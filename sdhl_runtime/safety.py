@@ -114,6 +114,11 @@ class SafetyParams:
     recovery_rate: float = 0.1  # -, the same while h < 0 (inside the margin): h recovers by this share per step
     u_tol: float = 1e-3  # m/s^2: resolution of the largest certified command
     gap_tol: float = 1e-6  # m: an intervention aims this far above d0, so rounding cannot undo the next step's check
+    # Resolution of the readings the caller feeds (gap m, speeds m/s, acceleration m/s^2), each taken at its
+    # unfavourable end. The next step's readings can then be up to one step worse than this step's in each, so an
+    # intervention aims the slack this loss can cost above d0 (recursive feasibility under quantisation,
+    # docs/safety.md). 0: exact inputs (the layer on its own); the node sets the DBC's 0.01.
+    sensor_step: float = 0.0
     # Identified lag (docs/safety.md, "A plant slower than the model"): the node raises the lag the layer assumes
     # to what the actuator monitor identifies, never below tau_a and never above tau_max.
     tau_max: float = 1.5  # s: the largest lag the layer accepts from an identification (a slower one: capped, said)
@@ -129,6 +134,7 @@ class SafetyParams:
         non_negative_number("safety.margin", self.margin)
         positive_number("safety.u_tol", self.u_tol)
         non_negative_number("safety.gap_tol", self.gap_tol)
+        non_negative_number("safety.sensor_step", self.sensor_step)
         if positive_number("safety.tau_max", self.tau_max) < self.tau_a:
             raise ConfigError("safety.tau_max", f"must be >= tau_a = {self.tau_a}, got {self.tau_max}")
         non_negative_number("safety.lag_hysteresis", self.lag_hysteresis)
@@ -563,13 +569,29 @@ class SafetyLayer:
             return base - follower_travel(v, a, up if up > w else w, dead, w, dt, c, tau)
 
         s_u = slack(u)
-        if not (gap_ok and s_u >= 0.0):
+        # Recursive feasibility under quantised readings: the next step's readings (each at its unfavourable end)
+        # may be up to one step worse than this step's in each of gap, v, a and v_pred, so a command is kept that far
+        # above the bound (``cushion``) while the follower moves. At rest, with a command that cannot launch the car,
+        # the next readings cannot be worse: the gap and the predecessor's speed can only grow, and rounding is
+        # monotone. gap_tol is for the arithmetic.
+        cushion = p.gap_tol
+        q = p.sensor_step
+        if q > 0.0:
+            # the gap q shorter, the predecessor 2q slower (ego speed + range rate), the ego q faster with q more
+            # acceleration; the travel is taken at the candidate, the upper end of any search below, where the
+            # travel is most sensitive to them
+            w = u if u > lo else lo
+            w_dead = up if up > w else w
+            cushion += q + 2.0 * q * vp / b + (
+                follower_travel(v + q, a + q if a + q < a_max else a_max, w_dead, dead, w, dt, c, tau)
+                - follower_travel(v, a, w_dead, dead, w, dt, c, tau))
+        keep = cushion if (q > 0.0 and not (v <= q and u <= 0.0)) else 0.0
+        if not (gap_ok and s_u >= keep):
             s_e = slack(a_e)
             if not (gap_ok and s_e >= 0.0):
                 return SafetyDecision(a_e, a_e != u_des, Reason.UNSAFE, False, min(s_e, gap - p.d0), h, u_des, bad)
             reason = Reason.EMERGENCY
-            # Aim gap_tol above the bound, so that rounding cannot flip the next step's check (recursive feasibility).
-            cushion = p.gap_tol
+            # Aim the cushion above the bound, so that the next step's check still certifies a_emergency.
             if s_e <= cushion:
                 u, s_u = a_e, s_e
             else:

@@ -318,7 +318,8 @@ def test_a_broken_layer_fails_the_checks(broken, what):
     dict(a_emergency=-7.0, a_min=-4.0),  # the predecessor brakes harder than the follower can
     dict(latency=0.05, tau_a=0.2),
     dict(tau_a=0.8, d0=4.0, margin=0.0),
-], ids=["b6", "ae7", "lat50-tau02", "tau08-d04"])
+    dict(sensor_step=0.01),  # the node's quantisation cushion: it only lowers commands, the guarantee is unchanged
+], ids=["b6", "ae7", "lat50-tau02", "tau08-d04", "q001"])
 def test_other_parameters_keep_the_guarantee(overrides):
     """The argument does not rest on the defaults: a coarser grid, every adversarial sequence, both latency ends."""
     p = SafetyParams.from_config(**overrides)
@@ -679,3 +680,91 @@ def test_assumed_lag_certificate_holds_on_the_slow_plant_and_the_model_lag_does_
 def test_lag_params_are_validated(field, value):
     with pytest.raises(ConfigError, match=f"safety.{field}"):
         SafetyParams(**{field: value})
+
+
+# -- quantised readings (the node's): recursive feasibility and the standstill -------------------------------------
+
+
+def _quantised_loop(layer, v0, gap0, b, t_brake=1.0, t_end=12.0, q=0.01, latency=P.latency):
+    """A follower that wants to hold its speed, through the layer, on the SIL's exact vehicle model, fed readings as
+    the node feeds them: rounded to ``q`` (the DBC's step) and taken at their unfavourable end (gap q/2 shorter, ego
+    speed and acceleration q/2 higher, predecessor speed = ego speed + range rate - q). The predecessor cruises,
+    then brakes at ``b`` to a stop at ``t_brake``. Returns rows (t, true gap, v, v_pred, u, reason, certified)."""
+    h, dt = q / 2, P.dt
+    xp, vp, x, v, a = gap0, v0, 0.0, v0, 0.0
+    u_prev, rows = 0.0, []
+    for n in range(int(round(t_end / dt))):
+        t = n * dt
+        ap = -b if t >= t_brake - 1e-9 and vp > 0.0 else 0.0
+        g = xp - x
+        rg, rv, ra, rr = round(g / q) * q, round(v / q) * q, round(a / q) * q, round((vp - v) / q) * q
+        d = layer.filter(0.0, max(rg - h, 0.0), rv + h, ra + h, max(rv + rr - 2 * h, 0.0), ap, u_prev)
+        u = math.floor(d.u / q + 1e-6) * q if d.intervened else d.u  # the node rounds a replaced command down
+        rows.append((t, g, v, vp, u, d.reason, d.certified))
+        for c, hh in ((u_prev, latency), (u, dt - latency)):
+            for _ in range(10):
+                x, v, a = advance_lag(x, v, a, c, hh / 10, P.tau_a)
+                xp, vp, _ = advance_constant_accel(xp, vp, ap, hh / 10)
+        u_prev = u
+    return rows
+
+
+@pytest.mark.parametrize("v0, gap0, b", [(30.0, 17.9, 9.0), (17.0, 15.0, 9.0), (17.0, 11.2, 9.0), (25.0, 15.0, 8.0),
+                                         (10.0, 8.0, 9.0)])
+def test_quantised_readings_keep_every_step_certified_and_the_standstill_above_d0(v0, gap0, b):
+    """With readings quantised to 0.01 and taken at their unfavourable end (the node's), a layer that aims the
+    quantisation cushion above d0 (``sensor_step``) never loses its certificate on the way to a standstill nor at
+    it: no `unsafe` step, no emergency step once both cars stand, and the true standstill gap reads >= d0. A layer
+    that aims only 1e-6 m above d0 ends 1-4 mm above it, where the reading, 5 mm shorter, is below d0: every
+    standstill step was `unsafe` (the count issue 13's standstill showed), and some steps on the way too."""
+    layer = SafetyLayer(SafetyParams.from_config(sensor_step=0.01))
+    rows = _quantised_loop(layer, v0, gap0, b)
+    assert not any(r[5] is Reason.UNSAFE for r in rows)
+    assert min(r[1] for r in rows) >= P.d0 - TOL
+    stand = [r for r in rows if r[2] == 0.0 and r[3] == 0.0]
+    # certified, and never the emergency layer (the comfort regime may still ask for brakes held at rest)
+    assert len(stand) >= 10 and all(r[6] and r[5] not in (Reason.EMERGENCY, Reason.UNSAFE) for r in stand)
+    assert round(stand[-1][1], 2) - 0.005 >= P.d0  # the node's reading of the true standstill gap
+    assert stand[-1][1] <= P.d0 + 0.05  # and the cushion is centimetres, not a comfort margin
+    old = _quantised_loop(LAYER, v0, gap0, b)
+    assert min(r[1] for r in old) >= P.d0 - TOL  # the guarantee held, but the count said otherwise
+    assert sum(r[5] is Reason.UNSAFE and r[2] == 0.0 for r in old) >= 10
+
+
+@st.composite
+def near_bound(draw):
+    v = draw(st.floats(0.5, 40.0))
+    v_pred = draw(st.floats(0.0, 40.0))
+    a = draw(st.floats(-8.0, P.a_max))
+    u_prev = draw(st.floats(-8.0, P.a_max))
+    offset = draw(st.floats(0.0, 0.5))
+    u_des = draw(st.floats(P.a_min, P.a_max))
+    pred_a = draw(st.floats(-P.b_max, 2.0))  # what the predecessor does over the period (its reading: none)
+    errs = draw(st.tuples(*[st.floats(0.0, 1.0)] * 4))  # where this step's readings lie in their intervals
+    return dict(v=v, v_pred=v_pred, a=a, u_prev=u_prev, offset=offset, u_des=u_des, pred_a=pred_a, errs=errs)
+
+
+@PROPERTY
+@given(st.lists(near_bound(), min_size=1, max_size=30))
+def test_property_after_a_certified_step_the_next_quantised_reading_still_certifies_the_emergency(cases):
+    """Recursive feasibility under quantisation: readings within one step q of the truth on their unfavourable side
+    (gap short, ego fast, predecessor slow by up to 2q), a command the layer certifies for a moving follower, one
+    period of the true plant (latency at the previous command, then the command; any predecessor acceleration in
+    [-b_max, 2]), and the next readings at the far end of their intervals: a_emergency is still certified."""
+    q = 0.01
+    layer = SafetyLayer(SafetyParams.from_config(sensor_step=q))
+    for c in cases:
+        gap_r = layer.safe_gap(c["v"], c["v_pred"], c["a"], P.a_min, c["u_prev"]) + c["offset"]
+        eg, ev, ea, ep = c["errs"]
+        # the truth behind this step's readings (readings on their unfavourable side of it)
+        g, v, a, vp = gap_r + eg * q, max(c["v"] - ev * q, 0.0), c["a"] - ea * q, c["v_pred"] + ep * 2 * q
+        d = layer.filter(c["u_des"], gap_r, c["v"], c["a"], c["v_pred"], math.nan, c["u_prev"])
+        if not d.certified or (c["v"] <= q and d.u <= 0.0):
+            continue
+        xp, x = g, 0.0
+        for cmd, hh in ((c["u_prev"], P.latency), (d.u, P.dt - P.latency)):
+            for _ in range(10):
+                x, v, a = advance_lag(x, v, a, cmd, hh / 10, P.tau_a)
+                xp, vp, _ = advance_constant_accel(xp, vp, c["pred_a"], hh / 10)
+        nxt = layer.filter(P.a_emergency, xp - x - q, v + q, a + q, max(vp - 2 * q, 0.0), math.nan, d.u)
+        assert nxt.certified, (c, d, nxt)
