@@ -52,8 +52,9 @@ from .vehicles import ovm_equilibrium_gap
 from .world import simulated_human
 
 # bump when a scenario's definition changes (it is in every run's fingerprint); 2: the node's layer assumes an
-# identified lag, the warm-up scenario
-HARD_VERSION = 2
+# identified lag, the warm-up scenario; 3: the lag identified from the first hard step, the layer's quantisation
+# cushion (a record of an earlier layer is not reused)
+HARD_VERSION = 3
 STANDSTILL_SPEED = 0.05  # m/s: a follower slower than this counts as standing
 
 
