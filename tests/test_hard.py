@@ -121,6 +121,8 @@ def test_small_hard_campaign_through_the_cli(build_dir: Path, tmp_path: Path) ->
         if safety == "on":
             assert hits == [] and min(m["min_gap"]) >= 2.0 - 1e-6 and min(m["safety_interventions"]) > 0
             assert max(m["peak_decel"]) > 5.0 and m["commands_out_of_bounds"] == 0
+            # the stop ends >= d0 as the node reads it, so no standstill step is counted uncertified (issue 13)
+            assert min(m["final_standstill_gap"]) >= 2.005 and m["safety_uncertified_steps"] == [0, 0]
         else:
             assert hits and m["safety_interventions"] == [0, 0] and max(m["peak_decel"]) <= 5.0 + 1e-6
     rows = {(r["controller"], r["safety"]): r for r in summary["hard"]}
@@ -129,6 +131,19 @@ def test_small_hard_campaign_through_the_cli(build_dir: Path, tmp_path: Path) ->
     assert "| hv_stop_v30_a9 | sdhl | on |" in report and "| hv_stop_v30_a9 | baseline | off |" in report
     assert "With the layer **off**: hv_stop_v30_a9 (baseline); hv_stop_v30_a9 (sdhl)." in report
     assert "With the layer **on**: none." in report
+
+
+def test_a_lag_first_seen_in_the_emergency_still_stops_at_least_d0_behind(build_dir: Path, tmp_path: Path) -> None:
+    """The 0.8 s actuator (the model's 0.4 s) first excited by the emergency stop itself: the first hard step
+    identifies the lag, and both controllers stand >= d0 behind (they stood 1.5-1.8 m behind before)."""
+    out = tmp_path / "lag"
+    proc = run_cli("--grid", "hard", "--cells", "hard_lag08_hv_stop_v17_a8_on", "--seeds", "1", "--out", str(out),
+                   "--build-dir", str(build_dir), "--no-progress", "--json")
+    assert proc.returncode == 0, proc.stderr
+    for r in json.loads((out / "metrics.json").read_text())["runs"]:
+        m = r["metrics"]
+        assert min(m["final_standstill_gap"]) >= 2.0, (r["controller"], m["final_standstill_gap"])
+        assert min(m["safety_assumed_lag"]) > 0.8
 
 
 def test_unknown_hard_cell_exits_2(tmp_path: Path, build_dir: Path) -> None:
