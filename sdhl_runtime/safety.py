@@ -35,6 +35,11 @@ the condition asks for ``h`` to recover by ``recovery_rate * |h|`` per step: the
 ``a_min``, and the gap opens smoothly before the certified bound is reached. In steady following with ``h >= 0``
 the condition holds with equality and the layer never intervenes.
 
+*Quantised readings* (``sensor_step``, set by the node): readings taken at the unfavourable end of their
+quantisation interval can be one step worse at the next call than at this one. While the follower moves, the layer
+keeps that loss (the cushion) above the bound, so that the next call still certifies ``a_emergency``; at rest, with
+a command that cannot launch the car, the readings cannot get worse and no cushion is kept.
+
 ``python -m sdhl_runtime.safety [--bench]`` prints the speeds above which a gap is not certified / is opened (and
 the per-call cost).
 
