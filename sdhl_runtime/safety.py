@@ -583,13 +583,18 @@ class SafetyLayer:
         q = p.sensor_step
         if q > 0.0:
             # the gap q shorter, the predecessor 2q slower (ego speed + range rate), the ego q faster with q more
-            # acceleration; the travel is taken at the candidate, the upper end of any search below, where the
-            # travel is most sensitive to them
+            # acceleration. The travel's sensitivity to the last two is taken where the next check sees it: at the
+            # modelled state one period on, under the candidate (the upper end of any search below, where the
+            # travel is most sensitive), with the next check's response (the candidate through the dead time, then
+            # a_emergency for a period, then c)
             w = u if u > lo else lo
             w_dead = up if up > w else w
-            cushion += q + 2.0 * q * vp / b + (
-                follower_travel(v + q, a + q if a + q < a_max else a_max, w_dead, dead, w, dt, c, tau)
-                - follower_travel(v, a, w_dead, dead, w, dt, c, tau))
+            _, v1, a1 = _phase(v, a, w_dead, dead if dead < dt else dt, tau)
+            _, v1, a1 = _phase(v1, a1, w, dt - dead if dead < dt else 0.0, tau)
+            a1q = a1 + q if a1 + q < a_max else a_max
+            e = a_e if a_e > lo else lo
+            cushion += q + 2.0 * q * vp / b + (follower_travel(v1 + q, a1q, w, dead, e, dt, c, tau)
+                                               - follower_travel(v1, a1, w, dead, e, dt, c, tau))
         keep = cushion if (q > 0.0 and not (v <= q and u <= 0.0)) else 0.0
         if not (gap_ok and s_u >= keep):
             s_e = slack(a_e)
