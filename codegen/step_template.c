@@ -20,6 +20,7 @@
 #include <time.h>
 #endif
 
+#include "${prefix}_abi.h"
 #include "${prefix}_condense.h"
 #ifndef SDHL_NO_BACKUP
 #include "${prefix}_backup.h"
@@ -58,13 +59,9 @@ static const double AMAX = $a_max;
 static const double LIM_V_SLOW = $lim_v_slow, LIM_V_FAST = $lim_v_fast;
 static const double LIM_LO_SLOW = $lim_lo_slow, LIM_HI_SLOW = $lim_hi_slow, LIM_LO_FAST = $lim_lo_fast,
                     LIM_HI_FAST = $lim_hi_fast;
-static const double V0 = $v0;
-static const double BETA = $beta;
-static const double SC = $s_c;
-static const double ALPHA = $alpha;
-static const double SIGMA0 = $sigma0;
-static const double LAMBDA = $lam;   /* relative-speed gain (FVDM) */
-static const double TAU_R = $tau_r;  /* acceleration relaxation time (OU) */
+/* The leader model's parameters are inputs of the step (in[IN_V0 .. IN_TAU_R]), so that an online estimator can
+ * change them without a rebuild; these are the values the solver was generated for (${prefix}_default_driver). */
+static const double DEFAULT_DRIVER[DRV_LEN] = {$v0, $beta, $s_c, $alpha, $sigma0, $lam, $tau_r};
 /* Gauss-Hermite points and weights of the standard normal (sum of weights 1) */
 static const double GH_Z[M_INT] = {$gh_z};
 static const double GH_W[M_INT] = {$gh_w};
@@ -91,12 +88,9 @@ static const double GAP_ROW[N_H][N_H] = {$gap_rows};
 static const int GAP_ROW_NONZERO[N_H] = {$gap_row_nonzero};
 static const char SPEC_HASH[] = "$spec_hash";
 
-enum { IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_VP, IN_AP, IN_GAP_P,
-       IN_NPLAN, IN_PLAN };
-enum { INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
-       INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0, INFO_KKT = INFO_X0 + NX, INFO_SOLVER, INFO_PRIMARY_STATUS, INFO_LEN };
+/* the input, info and status layouts (IN_*, INFO_*, ST_*) are in ${prefix}_abi.h, generated from the runtime's */
+_Static_assert(INFO_KKT == INFO_X0 + NX, "the info vector holds x0 (NX entries) before the KKT residual");
 enum { SOLVER_IPM = 0, SOLVER_BACKUP = 1 };
-enum { ST_OK = 0, ST_MAX_ITER = 1, ST_NUMERICAL = 2, ST_BAD_INPUT = 3 };
 
 #define IPM_MAX_ITER 80
 /* Convergence: the largest scaled KKT residual (see solve_qp) at most KKT_TOL; complementarity counts at
@@ -114,6 +108,8 @@ typedef struct {
     int parent[NMAX], depth[NMAX], n_children[NMAX];
     double prob[NMAX], p_branch[NMAX], a_leader[NMAX], a_pred[NMAX], v_leader[NMAX], radar_gap[NMAX];
     double free_resp[NMAX][NX], x0[NX], v_hv;
+    /* this step's leader model (from the input): v0, beta, s_c, alpha, sigma0, lambda, tau_r; tanh(alpha) */
+    struct { double v0, beta, sc, alpha, sigma0, lam, tau_r, tanh_alpha; } drv;
     /* the distribution of each node's children (eq. 13-14): moments, and the upper tails of the interior
      * edges 1..m-1 (the outer two are computed only when an end interval is added, see cand_value) */
     double kid_mean[NMAX], kid_sd[NMAX], kid_tail[NMAX][M_INT + 1];
@@ -236,7 +232,9 @@ void ${prefix}_discretise(double mean, double sd, double *prob, double *value) {
     }
 }
 
-static double optimal_velocity(double s) { return V0 / 2.0 * (tanh(s / SC - ALPHA) + tanh(ALPHA)); }
+static double optimal_velocity(const ws_t *w, double s) {
+    return w->drv.v0 / 2.0 * (tanh(s / w->drv.sc - w->drv.alpha) + w->drv.tanh_alpha);
+}
 
 /* ---------------------------------------------------------------- scenario tree (section 3.4) */
 
@@ -286,22 +284,22 @@ static void push_children(ws_t *w, int node) {
     int i, head = -1;
     if (w->depth[node] >= N_H) return;
     if (node == 0) {
-        vop = optimal_velocity(w->radar_gap[0]);
+        vop = optimal_velocity(w, w->radar_gap[0]);
     } else {
         int par = w->parent[node];
         if (!w->kid_vop_ok[par]) {
-            w->kid_vop[par] = optimal_velocity(w->radar_gap[node]);
+            w->kid_vop[par] = optimal_velocity(w, w->radar_gap[node]);
             w->kid_vop_ok[par] = 1;
         }
         vop = w->kid_vop[par];
     }
     /* eq. 11 and its relatives: the same operations as branch_moments of the reference */
-    mean = BETA * (vop - w->v_leader[node]);
+    mean = w->drv.beta * (vop - w->v_leader[node]);
     if (MODEL != 0) {
-        mean = clampd(mean + LAMBDA * (w->v_hv - w->v_leader[node]), AMIN, AMAX);
-        if (MODEL == 2) mean = w->a_leader[node] + DT / TAU_R * (mean - w->a_leader[node]);
+        mean = clampd(mean + w->drv.lam * (w->v_hv - w->v_leader[node]), AMIN, AMAX);
+        if (MODEL == 2) mean = w->a_leader[node] + DT / w->drv.tau_r * (mean - w->a_leader[node]);
     }
-    sd = SIGMA0 * sqrt((w->v_leader[node] > 0.0 ? w->v_leader[node] : 0.0) * DT);
+    sd = w->drv.sigma0 * sqrt((w->v_leader[node] > 0.0 ? w->v_leader[node] : 0.0) * DT);
     w->kid_mean[node] = mean;
     w->kid_sd[node] = sd;
     if (BRANCHING == 1) {
@@ -892,8 +890,21 @@ void ${prefix}_command_bounds(double v, double *lo, double *hi) {
 }
 /* ---------------------------------------------------------------- the step */
 
+/* The generated leader model into in[IN_V0 .. IN_TAU_R]: what the step uses unless an estimator says otherwise. */
+void ${prefix}_default_driver(double *in) {
+    int k;
+    for (k = 0; k < DRV_LEN; ++k) in[IN_V0 + k] = DEFAULT_DRIVER[k];
+}
+
+/* Whether the leader model of in[] is usable: v0, beta, s_c, tau_r > 0; sigma0, lambda >= 0 (finite: checked). */
+static int driver_ok(const double *in) {
+    return in[IN_V0] > 0.0 && in[IN_BETA] > 0.0 && in[IN_SC] > 0.0 && in[IN_TAU_R] > 0.0 && in[IN_SIGMA0] >= 0.0
+           && in[IN_LAMBDA] >= 0.0;
+}
+
 /* Input layout (double in[]): follower_index, v, a, v_L, a_L, gap_to_ego (h_L), radar_gap (s),
- * radar_range_rate, v_P, a_P, gap_P (h_P), n_plan, plan[N_H]. */
+ * radar_range_rate, v_P, a_P, gap_P (h_P), n_plan, the leader model (v0, beta, s_c, alpha, sigma0, lambda,
+ * tau_r), plan[N_H]. */
 int ${prefix}_step(const double *in, double *U_out, double *info, void *workspace) {
     ws_t *w = (ws_t *)workspace;
     double t0 = now_us(), t1, t2, t3;
@@ -902,7 +913,18 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     for (k = 0; k < IN_PLAN + N_H; ++k)
         if (!isfinite(in[k])) { info[INFO_STATUS] = ST_BAD_INPUT; return ST_BAD_INPUT; }
     follower = (int)in[IN_FOLLOWER];
-    if (follower < 1 || in[IN_NPLAN] < 0 || in[IN_NPLAN] > N_H) { info[INFO_STATUS] = ST_BAD_INPUT; return ST_BAD_INPUT; }
+    if (follower < 1 || in[IN_NPLAN] < 0 || in[IN_NPLAN] > N_H || !driver_ok(in)) {
+        info[INFO_STATUS] = ST_BAD_INPUT;
+        return ST_BAD_INPUT;
+    }
+    w->drv.v0 = in[IN_V0];
+    w->drv.beta = in[IN_BETA];
+    w->drv.sc = in[IN_SC];
+    w->drv.alpha = in[IN_ALPHA];
+    w->drv.sigma0 = in[IN_SIGMA0];
+    w->drv.lam = in[IN_LAMBDA];
+    w->drv.tau_r = in[IN_TAU_R];
+    w->drv.tanh_alpha = tanh(w->drv.alpha);
     /* Definition 1: x = [h_L* - h_L, v_L - v, h_P* - h_P, v_P - v, a] */
     x0[0] = (follower * DESIRED_GAP + (follower - 1) * VEHICLE_LENGTH) - in[IN_GAP_L];
     x0[1] = in[IN_VL] - in[IN_V];

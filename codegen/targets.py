@@ -174,6 +174,9 @@ def header_source(config: SdhlConfig, target: Target, workspace_bytes: int) -> s
         f"int {p}_horizon(void);",
         f"int {p}_n_max(void);",
         f"int {p}_info_len(void);",
+        f"/* the leader model the solver was generated for into in[{P}_IN_V0 .. {P}_IN_TAU_R] (an estimator may",
+        " * write others there: the step validates them, ST_BAD_INPUT otherwise) */",
+        f"void {p}_default_driver(double *in);",
         f"/* the last step's tree into out[8 * {P}_N_MAX], rows parent, depth, prob, a_leader, a_pred, v_leader,",
         " * radar_gap, p_branch; returns the number of nodes */",
         f"int {p}_tree(const void *workspace, double *out);",
@@ -199,6 +202,7 @@ int main(void) {{
     in[{P}_IN_VL] = 20.0; in[{P}_IN_AL] = 0.0; in[{P}_IN_GAP_L] = 15.0;
     in[{P}_IN_RADAR_GAP] = 25.0; in[{P}_IN_RANGE_RATE] = 0.0;
     in[{P}_IN_VP] = 20.0; in[{P}_IN_AP] = 0.0; in[{P}_IN_GAP_P] = 15.0; in[{P}_IN_NPLAN] = 0;
+    {p}_default_driver(in); /* the generated leader model */
     if ({p}_step(in, U, info, workspace) != {P}_ST_OK) return 1;
     command = U[0]; /* U[1..] is the plan to broadcast to the follower behind */
     return (U[0] >= {P}_U_MIN && U[0] <= {P}_U_MAX) ? 0 : 2;

@@ -241,10 +241,15 @@ class SdhlConfig:
     weights: Weights = field(default_factory=Weights)
     tree: TreeSpec = field(default_factory=TreeSpec)
     vehicle: Vehicle = field(default_factory=Vehicle)
+    # online adaptation of the leader model (sdhl_runtime.adapt): a run-time choice, not a property of the
+    # generated library, so it is outside the spec hash (to_dict leaves it out)
+    adapt: bool = False
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ConfigError("controller", f"must be one of {', '.join(CONTROLLERS)}, got {self.controller!r}")
+        if not isinstance(self.adapt, bool):
+            raise ConfigError("adapt", f"must be on or off, got {self.adapt!r}")
 
     # The baseline HL-CACC has one deterministic branch: N + 1 nodes, no hinge.
     @property
@@ -269,8 +274,14 @@ class SdhlConfig:
     def with_driver(self, **driver: float) -> "SdhlConfig":
         return dataclasses.replace(self, driver=dataclasses.replace(self.driver, **driver))
 
+    def with_adapt(self, adapt: bool) -> "SdhlConfig":
+        return dataclasses.replace(self, adapt=adapt)
+
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """What the generated library depends on (the spec hash's payload): everything but ``adapt``."""
+        out = dataclasses.asdict(self)
+        del out["adapt"]
+        return out
 
     def params_json(self) -> dict[str, Any]:
         """The ``params`` object of ``sdhl solve`` (DESIGN.md, CLI contract)."""
@@ -364,4 +375,15 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
         config = dataclasses.replace(config, weights=dataclasses.replace(config.weights, **risk))
     if "limits" in data:
         config = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=data["limits"]))
+    if "adapt" in data:
+        config = dataclasses.replace(config, adapt=parse_adapt(data["adapt"], "adapt"))
     return config
+
+
+def parse_adapt(value: Any, field_name: str = "--adapt") -> bool:
+    """``"on"`` / ``"off"`` (or a JSON bool) as the ``adapt`` switch."""
+    if isinstance(value, bool):
+        return value
+    if value in ("on", "off"):
+        return value == "on"
+    raise ConfigError(field_name, f"must be on or off, got {value!r}")

@@ -12,11 +12,13 @@ import ctypes
 import json
 import math
 from dataclasses import dataclass
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from .config import SdhlConfig, spec_hash
-from .errors import SolverError
+from .config import SdhlConfig, finite_number, non_negative_number, positive_number, spec_hash
+from .adapt import AdaptOptions, OnlineEstimator
+from .errors import ConfigError, SolverError
 from .fallback import AccLaw
 from .state import ControllerInput
 
@@ -24,7 +26,10 @@ DEFAULT_BUILD_DIR = Path("build") / "solvers"
 
 # Must match the enums of codegen/step_template.c.
 IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_VP, IN_AP, IN_GAP_P, \
-    IN_NPLAN, IN_PLAN = range(13)
+    IN_NPLAN, IN_V0, IN_BETA, IN_SC, IN_ALPHA, IN_SIGMA0, IN_LAMBDA, IN_TAU_R, IN_PLAN = range(20)
+# the leader model's parameters in the input vector, in[IN_V0 + k] for DRIVER_PARAMS[k] (DriverModel's names)
+DRIVER_PARAMS = ("v0", "beta", "s_c", "alpha", "sigma0", "lam", "tau_r")
+DRV_V0, DRV_BETA, DRV_SC, DRV_ALPHA, DRV_SIGMA0, DRV_LAMBDA, DRV_TAU_R, DRV_LEN = range(8)
 (INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
  INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0) = range(11)
 INFO_KKT, INFO_SOLVER, INFO_PRIMARY_STATUS = INFO_X0 + 5, INFO_X0 + 6, INFO_X0 + 7
@@ -62,8 +67,9 @@ class StepResult:
 
 
 def write_input(buf: Any, s: ControllerInput, horizon: int) -> None:
-    """Fill the compiled step's input vector (``IN_*`` layout, ``IN_PLAN + horizon`` doubles) from ``s``; plan
-    entries beyond the predecessor's plan keep their old values (the step reads only ``n_plan`` of them)."""
+    """Fill the measured part of the compiled step's input vector (``IN_*`` layout, ``IN_PLAN + horizon``
+    doubles) from ``s``; plan entries beyond the predecessor's plan keep their old values (the step reads only
+    ``n_plan`` of them). The leader model's block (``write_driver``) is left as it is."""
     buf[IN_FOLLOWER] = s.follower_index
     buf[IN_V] = s.v
     buf[IN_A] = s.a
@@ -82,6 +88,16 @@ def write_input(buf: Any, s: ControllerInput, horizon: int) -> None:
         buf[IN_PLAN:IN_PLAN + n_plan] = plan[:n_plan]
 
 
+def driver_vector(driver: Any) -> tuple[float, ...]:
+    """The leader model's parameters as the step's input block (``DRIVER_PARAMS`` order) from a DriverModel."""
+    return tuple(float(getattr(driver, name)) for name in DRIVER_PARAMS)
+
+
+def write_driver(buf: Any, values: tuple[float, ...]) -> None:
+    """Write the leader model's parameters (``DRIVER_PARAMS`` order) into the step's input vector."""
+    buf[IN_V0:IN_V0 + len(DRIVER_PARAMS)] = values
+
+
 def library_path(config: SdhlConfig, build_dir: Path = DEFAULT_BUILD_DIR) -> Path:
     return Path(build_dir) / config.solver_name / f"lib{config.solver_name}.so"
 
@@ -97,7 +113,7 @@ class Controller:
     """The compiled SDHL (or baseline) step for one configuration; one instance per follower."""
 
     def __init__(self, config: SdhlConfig | None = None, build_dir: Path | str = DEFAULT_BUILD_DIR,
-                 fallback: AccLaw | None = None) -> None:
+                 fallback: AccLaw | None = None, adapt_options: AdaptOptions | None = None) -> None:
         self.config = config or SdhlConfig()
         self.build_dir = Path(build_dir)
         self.fallback = fallback or AccLaw()
@@ -124,7 +140,7 @@ class Controller:
         try:
             fn = {name: getattr(lib, f"{prefix}_{name}") for name in
                   ("step", "tree", "condensed", "workspace_size", "spec_hash", "horizon", "n_max", "info_len",
-                   "discretise", "set_ipm_iter_cap", "solve_backup", "hinge_rows", "gap_rows")}
+                   "discretise", "set_ipm_iter_cap", "solve_backup", "hinge_rows", "gap_rows", "default_driver")}
         except AttributeError as exc:
             raise SolverError(f"{lib_path} lacks symbol {exc}; {_regen_hint(self.config, self.build_dir)}") from None
         fn["spec_hash"].restype = ctypes.c_char_p
@@ -137,6 +153,14 @@ class Controller:
         self.n_max = int(fn["n_max"]())
         self._ws = ctypes.create_string_buffer(int(fn["workspace_size"]()))
         self._in = (ctypes.c_double * (IN_PLAN + self.horizon))()
+        # the leader model the library was generated for; the configuration's, by the spec hash
+        fn["default_driver"].argtypes = (ctypes.c_void_p,)
+        fn["default_driver"](ctypes.addressof(self._in))
+        self.default_driver: tuple[float, ...] = tuple(self._in[IN_V0:IN_V0 + len(DRIVER_PARAMS)])
+        if self.default_driver != driver_vector(self.config.driver):
+            raise SolverError(f"{lib_path} was generated for the leader model {self.default_driver}, the "
+                              f"configuration says {driver_vector(self.config.driver)}; "
+                              f"{_regen_hint(self.config, self.build_dir)}")
         self._U = (ctypes.c_double * self.horizon)()
         if int(fn["info_len"]()) != INFO_LEN:
             raise SolverError(f"{lib_path} has an info vector of {int(fn['info_len']())} entries, this runtime "
@@ -163,12 +187,18 @@ class Controller:
                       ctypes.addressof(self._ws))
         # the widest command bounds (the limits profile's envelope): every command the step returns is inside
         self.a_min, self.a_max = self.config.vehicle.command_envelope
+        # the online estimator of the leader model (config.adapt; the baseline has no leader model to adapt)
+        self.estimator: OnlineEstimator | None = None
+        if self.config.adapt and self.config.controller == "sdhl":
+            self.estimator = OnlineEstimator(lib, prefix, self._in, adapt_options)
 
     # -- the hot path ---------------------------------------------------------------------------------------
 
     def step(self, s: ControllerInput) -> StepResult:
         """One control step. ``s`` must already be validated (``state.from_mapping`` or ``validate()``)."""
         write_input(self._in, s, self.horizon)
+        if self.estimator is not None:
+            self.estimator.update()  # the leader sample just written in, the parameters written back
         code = self._step(*self._args)
         info = self._info
         u = self._U[:]
@@ -189,6 +219,48 @@ class Controller:
         return StepResult(u0, (u0,) * self.horizon, math.nan, f"fallback:{reason}", int(info[INFO_ITERS]),
                           int(info[INFO_NODES]), int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE],
                           info[INFO_T_CONDENSE], info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]))
+
+    # -- the leader model at run time -------------------------------------------------------------------------
+
+    @property
+    def driver(self) -> tuple[float, ...]:
+        """The leader model's parameters the next step uses (``DRIVER_PARAMS`` order)."""
+        return tuple(self._in[IN_V0:IN_V0 + len(DRIVER_PARAMS)])
+
+    def interrupt(self) -> None:
+        """Say that the next step does not follow the last one (no step ran for a period): the estimator, if any,
+        pairs no samples across the gap."""
+        if self.estimator is not None:
+            self.estimator.interrupt()
+
+    def reset_adaptation(self) -> None:
+        """A new leader: the estimator, if any, goes back to the generated leader model."""
+        if self.estimator is not None:
+            self.estimator.reset()
+            write_driver(self._in, self.default_driver)
+
+    def set_driver(self, values: Any = None) -> None:
+        """Use these leader-model parameters from the next step on, without a rebuild: a mapping of
+        ``DRIVER_PARAMS`` names (missing ones keep the generated value) or a sequence in that order; ``None``
+        restores the generated ones. The model kind and the branching are the library's. ``ConfigError`` (one
+        line naming the field) for a value the step would refuse."""
+        if values is None:
+            write_driver(self._in, self.default_driver)
+            return
+        if isinstance(values, Mapping):
+            unknown = sorted(set(values) - set(DRIVER_PARAMS))
+            if unknown:
+                raise ConfigError(f"driver.{unknown[0]}", f"not a run-time parameter; valid: {', '.join(DRIVER_PARAMS)}")
+            values = tuple(values.get(k, d) for k, d in zip(DRIVER_PARAMS, self.default_driver))
+        values = tuple(values)
+        if len(values) != len(DRIVER_PARAMS):
+            raise ConfigError("driver", f"needs {len(DRIVER_PARAMS)} values ({', '.join(DRIVER_PARAMS)}), got {len(values)}")
+        checked = []
+        for name, value in zip(DRIVER_PARAMS, values):
+            check = non_negative_number if name in ("sigma0", "lam") else (
+                finite_number if name == "alpha" else positive_number)
+            checked.append(float(check(f"driver.{name}", value)))
+        write_driver(self._in, tuple(checked))
 
     # -- inspection (not in the hot path) ---------------------------------------------------------------------
 

@@ -13,7 +13,7 @@ import pytest
 
 from codegen.generate import build_driver
 from sdhl_runtime.config import SdhlConfig
-from sdhl_runtime.solver import IN_PLAN, INFO_LEN, INFO_STATUS, write_input
+from sdhl_runtime.solver import IN_PLAN, INFO_LEN, INFO_STATUS, driver_vector, write_driver, write_input
 
 from _solvers import controller
 from test_controller import KINK_STATE, STATES, _kink_sweep
@@ -28,10 +28,12 @@ def _sanitizer_available(tmp_path) -> bool:
                           capture_output=True).returncode == 0
 
 
-def run_driver(exe, states, horizon: int, tmp_path, cap: int = 0) -> np.ndarray:
+def run_driver(exe, states, horizon: int, tmp_path, driver, cap: int = 0) -> np.ndarray:
+    """Run the batch driver ``exe`` on ``states`` with the leader model ``driver`` (a DriverModel)."""
     rows = np.zeros((len(states), IN_PLAN + horizon))
     for i, s in enumerate(states):
         write_input(rows[i], s, horizon)
+        write_driver(rows[i], driver_vector(driver))
     (tmp_path / "in.bin").write_bytes(rows.astype("<f8").tobytes())
     cmd = [str(exe), str(tmp_path / "in.bin"), str(tmp_path / "out.bin")] + ([str(cap)] if cap else [])
     env = {"ASAN_OPTIONS": "detect_leaks=1:abort_on_error=0", "UBSAN_OPTIONS": "print_stacktrace=1"}
@@ -55,12 +57,12 @@ def test_sanitized_step_has_no_reports_and_equals_the_library(nodes, tmp_path):
     states = [KINK_STATE, *STATES, *_kink_sweep(300, seed=nodes), *standstill]
     assert len(standstill) >= 50
     ctrl = controller(config)
-    out = run_driver(exe, states, horizon, tmp_path)
+    out = run_driver(exe, states, horizon, tmp_path, config.driver)
     for row, s in zip(out, states):
         r = ctrl.step(s)
         assert row[horizon + INFO_STATUS] == 0 and r.ok
         assert abs(row[0] - r.u0) <= 1e-9
     # the backup path: every state solved by DAQP under the sanitizers
-    forced = run_driver(exe, states[:80], horizon, tmp_path, cap=2)
+    forced = run_driver(exe, states[:80], horizon, tmp_path, config.driver, cap=2)
     assert np.all(forced[:, horizon + INFO_STATUS] == 0)
     assert np.all(np.abs(forced[:, 0] - out[:80, 0]) <= 1e-6)

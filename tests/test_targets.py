@@ -184,11 +184,11 @@ def test_aarch64_under_qemu_equals_the_x86_64_build(nodes, tmp_path):
     states = _corpus()
     assert len(states) > 2500 and {1, 2} <= {s.follower_index for s in states}
     native = build_driver(config, tmp_path / "x86", flags=("-O3",), backup=False)
-    host = run_driver(native, states, horizon, tmp_path)
+    host = run_driver(native, states, horizon, tmp_path, config.driver)
     wrapper = tmp_path / "qemu_driver.sh"
     wrapper.write_text(f'#!/bin/sh\nexec "{qemu}" "{built.driver}" "$@"\n')
     wrapper.chmod(0o755)
-    arm = run_driver(wrapper, states, horizon, tmp_path)
+    arm = run_driver(wrapper, states, horizon, tmp_path, config.driver)
     assert arm.shape == host.shape == (len(states), horizon + INFO_LEN + 1)
     status = horizon + INFO_STATUS
     np.testing.assert_array_equal(arm[:, status], host[:, status])

@@ -1,0 +1,261 @@
+"""Online adaptation of the leader model (issue 16): the step's run-time leader-model parameters against the
+reference, the compiled estimator against an independent Python implementation, its bounds, freezing, fading,
+reset and bad input, and the ``adapt`` switch end to end."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from codegen.reference import build_tree, node_qp, solve_reference
+from sdhl_runtime.adapt import AdaptOptions
+from sdhl_runtime.config import SdhlConfig, load_driver_params
+from sdhl_runtime.errors import ConfigError
+from sdhl_runtime.solver import DRIVER_PARAMS, Controller, driver_vector
+from sdhl_runtime.state import ControllerInput
+
+from _adapt_reference import Estimator
+from _solvers import controller, ensure
+from test_controller import STATES
+
+CALIBRATED = load_driver_params("calibrated")
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def leader_input(v: float, a: float, s: float, r: float) -> ControllerInput:
+    """Follower 1 at the desired gap behind a leader in state (v, a, radar gap s, range rate r)."""
+    return ControllerInput(1, v, 0.0, v, a, 15.0, s, r, v, a, 15.0)
+
+
+def simulated_leader(n: int, seed: int, tau_r: float = 1.2, sigma: float = 0.25, lam: float = 0.5,
+                     dt: float = 0.1) -> list[tuple[float, float, float, float]]:
+    """A leader following a speed-varying car ahead with OU-relaxed acceleration (not the calibrated driver)."""
+    rng = np.random.default_rng(seed)
+    v, a, s = 12.0, 0.0, 25.0
+    out = []
+    for k in range(n):
+        v_front = 12.0 + 4.0 * math.sin(2 * math.pi * k * dt / 40.0)
+        r = v_front - v
+        out.append((v, a, s, r))
+        target = 0.08 * (min(s, 40.0) - 1.2 * v) + lam * r
+        a = a + dt / tau_r * (target - a) + sigma * math.sqrt(max(v, 0.0) * dt) * float(rng.standard_normal())
+        a = min(max(a, -4.0), 2.5)
+        s += dt * (v_front - v)
+        v = max(v + dt * a, 0.0)
+    return out
+
+
+def test_step_takes_the_leader_model_as_input_and_matches_the_reference():
+    """Parameters written at run time give the tree and the plan of a library generated for them."""
+    ctrl = controller(CALIBRATED)
+    for i, change in enumerate([{"sigma0": 0.6, "tau_r": 0.8}, {"v0": 12.0, "beta": 0.4, "lam": 1.1},
+                                {"s_c": 4.0, "alpha": 1.5, "sigma0": 0.05}]):
+        ctrl.set_driver(change)
+        config = CALIBRATED.with_driver(**change)
+        assert ctrl.driver == driver_vector(config.driver)
+        for s in STATES[30 * i:30 * i + 30]:
+            r = ctrl.step(s)
+            assert r.ok, r.status
+            tree, ref = ctrl.tree(), build_tree(config, s)
+            for name in ("parent", "depth", "prob", "a_leader", "v_leader", "radar_gap"):
+                np.testing.assert_allclose(tree[name], getattr(ref, name), rtol=1e-12, atol=1e-12, err_msg=name)
+            assert abs(r.u0 - solve_reference(node_qp(config, s)).U[0]) <= 1e-5
+    ctrl.set_driver(None)
+    assert ctrl.driver == driver_vector(CALIBRATED.driver)
+
+
+def test_run_time_parameters_change_the_plan_without_a_rebuild():
+    ctrl = controller(CALIBRATED)
+    s = STATES[5]
+    u_default = ctrl.step(s).U
+    ctrl.set_driver({"sigma0": 1.5})
+    u_wide = ctrl.step(s).U
+    ctrl.set_driver(None)
+    assert ctrl.step(s).U == u_default
+    assert max(abs(x - y) for x, y in zip(u_default, u_wide)) > 1e-3
+
+
+@pytest.mark.parametrize("change, field", [({"v0": -1.0}, "driver.v0"), ({"sigma0": math.nan}, "driver.sigma0"),
+                                           ({"tau_r": 0.0}, "driver.tau_r"), ({"lam": -0.1}, "driver.lam"),
+                                           ({"kappa": 1.0}, "driver.kappa")])
+def test_bad_run_time_parameters_are_refused_with_the_field(change, field):
+    ctrl = controller(CALIBRATED)
+    with pytest.raises(ConfigError) as err:
+        ctrl.set_driver(change)
+    assert err.value.field == field
+    assert ctrl.driver == driver_vector(CALIBRATED.driver)
+
+
+def test_the_compiled_step_refuses_a_bad_leader_model_in_its_input():
+    """Whoever fills the input vector (firmware, an estimator): an invalid model is ST_BAD_INPUT, and the
+    runtime answers with its bounded fallback, never with a plan from nonsense."""
+    from sdhl_runtime.solver import IN_BETA, IN_SIGMA0
+
+    ctrl = controller(CALIBRATED)
+    for index, value in ((IN_BETA, 0.0), (IN_SIGMA0, -1.0), (IN_SIGMA0, math.inf)):
+        ctrl._in[index] = value
+        r = ctrl.step(STATES[0])
+        assert r.status == "fallback:bad_input" and ctrl.a_min <= r.u0 <= ctrl.a_max
+        ctrl.set_driver(None)
+        assert ctrl.step(STATES[0]).ok
+
+
+def _adaptive(config: SdhlConfig = CALIBRATED, options: AdaptOptions | None = None) -> Controller:
+    config = config.with_adapt(True)
+    return Controller(config, build_dir=ensure(config.with_adapt(False)), adapt_options=options)
+
+
+def _prior(ctrl: Controller) -> dict[str, float]:
+    return dict(zip(DRIVER_PARAMS, ctrl.default_driver))
+
+
+@pytest.mark.parametrize("model, options", [
+    ("ou_fvdm", AdaptOptions()),
+    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, horizon_s=0.5)),
+    ("ou_fvdm", AdaptOptions(adapt_mean=False)),
+    ("fvdm", AdaptOptions()),
+    ("paper", AdaptOptions()),
+])
+def test_compiled_estimator_equals_the_independent_reference(model, options):
+    config = CALIBRATED.with_driver(model=model) if model != "paper" else CALIBRATED.with_driver(
+        model="paper", lam=0.0)
+    ctrl = _adaptive(config, options)
+    ref = Estimator(model, _prior(ctrl), opt=options)
+    samples = simulated_leader(900, seed=4)
+    # a standstill stretch and a gap in the samples are part of the sequence
+    samples[300:360] = [(0.0, 0.0, 4.0, 0.0)] * 60
+    worst = 0.0
+    for k, x in enumerate(samples):
+        if k == 600:
+            ctrl.interrupt()
+            ref.interrupt()
+        r = ctrl.step(leader_input(*x))
+        assert r.ok, r.status
+        p = ref.update(x)
+        got = dict(zip(DRIVER_PARAMS, ctrl.driver))
+        worst = max(worst, max(abs(got[n] - p[n]) / max(abs(p[n]), 1e-9) for n in DRIVER_PARAMS))
+        fc = ctrl.estimator.state()["forecast"]
+        np.testing.assert_allclose(fc, ref.ring[-1], rtol=1e-9, atol=1e-12)
+    assert worst <= 1e-9
+    st = ctrl.estimator.state()
+    assert (st["updates"], st["frozen"], st["scored"]) == (ref.updates, ref.frozen, ref.scored)
+    assert st["scored"] > 500 and st["frozen"] >= 59
+
+
+def test_estimates_stay_within_their_bounds_on_wild_input():
+    """Whatever the leader does (a glitching, jumping, saturated record), every parameter stays in range."""
+    opt = AdaptOptions(memory_s=3.0)
+    ctrl = _adaptive(options=opt)
+    rng = np.random.default_rng(0)
+    for k in range(3000):
+        x = (float(rng.uniform(0, 40)), float(rng.uniform(-9, 5)), float(rng.uniform(0.5, 200)),
+             float(rng.uniform(-10, 10)))
+        r = ctrl.step(leader_input(*x))
+        p = dict(zip(DRIVER_PARAMS, ctrl.driver))
+        for name in ("v0", "beta", "lam", "tau_r", "sigma0"):
+            lo, hi = getattr(opt, name)
+            assert lo <= p[name] <= hi, (name, p[name])
+        assert (p["s_c"], p["alpha"]) == (_prior(ctrl)["s_c"], _prior(ctrl)["alpha"])
+        assert ctrl.a_min <= r.u0 <= ctrl.a_max
+
+
+def test_learns_a_noisier_driver_and_forgets_it_after_a_reset():
+    ctrl = _adaptive()
+    prior = _prior(ctrl)
+    for x in simulated_leader(1200, seed=1, sigma=0.6):
+        ctrl.step(leader_input(*x))
+    learnt = dict(zip(DRIVER_PARAMS, ctrl.driver))
+    assert learnt["sigma0"] > 2.0 * prior["sigma0"]
+    ctrl.reset_adaptation()
+    assert ctrl.driver == ctrl.default_driver
+    assert ctrl.estimator.state()["updates"] == 0
+
+
+def test_frozen_at_standstill_and_constant_speed_then_fades_to_the_prior():
+    ctrl = _adaptive()  # fade_s 300 s
+    prior = _prior(ctrl)
+    for x in simulated_leader(900, seed=2, sigma=0.6):
+        ctrl.step(leader_input(*x))
+    ctrl.step(leader_input(0.0, 0.0, 3.0, 0.0))  # (the transition into it is still a sample of the dynamics)
+    before = dict(zip(DRIVER_PARAMS, ctrl.driver))
+    state = ctrl.estimator.state()
+    # 1 s at standstill: nothing is learnt, the estimate hardly moves (0.3 % of the information fades)
+    for _ in range(10):
+        ctrl.step(leader_input(0.0, 0.0, 3.0, 0.0))
+    held = dict(zip(DRIVER_PARAMS, ctrl.driver))
+    assert ctrl.estimator.state()["updates"] == state["updates"]
+    for name in ("v0", "beta", "lam", "tau_r"):
+        assert abs(held[name] - before[name]) <= 0.01 * abs(before[name] - prior[name]) + 1e-12, name
+    # constant speed: no excitation, the same
+    for _ in range(10):
+        ctrl.step(leader_input(20.0, 0.0, 40.0, 0.0))
+    assert ctrl.estimator.state()["updates"] == state["updates"]
+    # an hour without information: back at the prior (mean dynamics; sigma0 from the standstill forecasts)
+    for _ in range(36000):
+        ctrl.step(leader_input(0.0, 0.0, 3.0, 0.0))
+    faded = dict(zip(DRIVER_PARAMS, ctrl.driver))
+    for name in DRIVER_PARAMS:
+        assert faded[name] == pytest.approx(prior[name], rel=0.02), name
+
+
+def test_adapt_off_is_the_generated_model_exactly():
+    plain, off = controller(CALIBRATED), Controller(CALIBRATED, build_dir=ensure(CALIBRATED))
+    assert off.estimator is None
+    for x in simulated_leader(200, seed=3):
+        s = leader_input(*x)
+        assert plain.step(s).U == off.step(s).U
+        assert off.driver == off.default_driver
+
+
+def test_adapt_is_outside_the_spec_hash_and_parsed_from_params(tmp_path):
+    from sdhl_runtime.config import spec_hash
+
+    assert spec_hash(CALIBRATED) == spec_hash(CALIBRATED.with_adapt(True))
+    f = tmp_path / "p.json"
+    f.write_text('{"driver": {"model": "ou_fvdm"}, "adapt": "on"}')
+    assert load_driver_params(f).adapt is True
+    f.write_text('{"driver": {}, "adapt": "maybe"}')
+    with pytest.raises(ConfigError) as err:
+        load_driver_params(f)
+    assert err.value.field == "adapt"
+
+
+def test_bad_options_are_refused():
+    with pytest.raises(ConfigError):
+        AdaptOptions(memory_s=-1.0)
+    with pytest.raises(ConfigError):
+        AdaptOptions(tau_r=(2.0, 1.0))
+    with pytest.raises(ConfigError):
+        _adaptive(options=AdaptOptions(horizon_s=60.0))  # beyond the estimator's forecast ring
+
+
+def test_non_finite_leader_sample_is_a_gap_not_a_lesson():
+    ctrl = _adaptive()
+    for x in simulated_leader(300, seed=5):
+        ctrl.step(leader_input(*x))
+    before = ctrl.driver
+    from sdhl_runtime.solver import IN_AL
+
+    ctrl._in[IN_AL] = math.nan
+    assert ctrl.estimator.update() == -1
+    assert ctrl.driver == before
+
+
+@pytest.mark.skipif(not (DATA / "ngsim_i80_precise_pairs.csv").exists(), reason="needs ../shared/data")
+def test_on_a_recorded_driver_the_estimator_equals_the_reference():
+    from hil_sim.calib_data import load_pairs
+
+    p = load_pairs([DATA / "ngsim_i80_precise_pairs.csv"], [50])[0]
+    ctrl = _adaptive()
+    ref = Estimator("ou_fvdm", _prior(ctrl))
+    for k in range(p.n):
+        x = (p.v_follower[k], p.a_follower[k], p.gap[k], p.v_leader[k] - p.v_follower[k])
+        ctrl.step(leader_input(*x))
+        want = ref.update(x)
+        got = dict(zip(DRIVER_PARAMS, ctrl.driver))
+        for name in DRIVER_PARAMS:
+            assert got[name] == pytest.approx(want[name], rel=1e-9), (k, name)
