@@ -134,15 +134,19 @@ def _compiler_version(cc: str) -> str:
 
 
 def _layout() -> tuple[list[tuple[str, int]], list[tuple[str, int]], list[tuple[str, int]]]:
-    """The step's input, info and status indices as the runtime knows them; the build's check unit
-    static-asserts each against the step's own enums, so a drift fails the build instead of the firmware."""
-    from sdhl_runtime import solver
+    """The step's input, info and status indices as the runtime defines them (codegen/abi.py); the build's check
+    unit static-asserts each against the generated ABI header the step includes, so a drift fails the build."""
+    from .abi import layout
 
-    names = [n for n in dir(solver) if re.fullmatch(r"(IN|INFO)_[A-Z0-9_]+", n) and isinstance(getattr(solver, n), int)]
-    ins = sorted(((n, getattr(solver, n)) for n in names if n.startswith("IN_")), key=lambda kv: kv[1])
-    info = sorted(((n, getattr(solver, n)) for n in names if n.startswith("INFO_")), key=lambda kv: kv[1])
-    status = [(f"ST_{name.upper()}", code) for code, name in sorted(solver.STATUS_NAMES.items())]
-    return ins, info, status
+    groups = layout()
+    return groups["IN"], groups["INFO"], groups["ST"]
+
+
+def _adapt_layout() -> list[tuple[str, int]]:
+    from .abi import layout
+
+    groups = layout()
+    return [*groups["ADAPT_OPT"], *groups["ADAPT_STATE"]]
 
 
 def header_source(config: SdhlConfig, target: Target, workspace_bytes: int) -> str:
@@ -177,6 +181,16 @@ def header_source(config: SdhlConfig, target: Target, workspace_bytes: int) -> s
         f"/* the leader model the solver was generated for into in[{P}_IN_V0 .. {P}_IN_TAU_R] (an estimator may",
         " * write others there: the step validates them, ST_BAD_INPUT otherwise) */",
         f"void {p}_default_driver(double *in);",
+        "/* the online estimator of the leader model (docs/adaptation.md): a workspace of adapt_size() bytes set",
+        f" * up by adapt_init(ws, in, opt[{P}_ADAPT_OPT_LEN]) with the prior in in[]; adapt_update(ws, in) before",
+        " * each step reads the leader's sample from in[] and writes the parameters to use into it */",
+        f"int {p}_adapt_size(void);",
+        f"int {p}_adapt_init(void *adapt_ws, const double *in, const double *opt);",
+        f"int {p}_adapt_update(void *adapt_ws, double *in);",
+        f"void {p}_adapt_interrupt(void *adapt_ws);",
+        f"void {p}_adapt_reset(void *adapt_ws);",
+        f"void {p}_adapt_state(const void *adapt_ws, double *out);",
+        *(f"#define {P}_{name} {value}" for name, value in _adapt_layout()),
         f"/* the last step's tree into out[8 * {P}_N_MAX], rows parent, depth, prob, a_leader, a_pred, v_leader,",
         " * radar_gap, p_branch; returns the number of nodes */",
         f"int {p}_tree(const void *workspace, double *out);",
@@ -217,8 +231,8 @@ def _makefile(config: SdhlConfig, target: Target) -> str:
             f"CFLAGS = {' '.join(target.cflags)} {' '.join(WARNINGS)}\n"
             f"LDFLAGS = {' '.join(target.example_ldflags)}\n\n"
             f"all: lib{p}.a example.elf\n\n"
-            f"lib{p}.a: {p}_step.o {p}_condense.o\n\t$(AR) rcs $@ $^\n\n"
-            f"%.o: %.c {p}_condense.h\n\t$(CC) $(CFLAGS) -c $< -o $@\n\n"
+            f"lib{p}.a: {p}_step.o {p}_condense.o {p}_adapt.o\n\t$(AR) rcs $@ $^\n\n"
+            f"%.o: %.c {p}_condense.h {p}_abi.h\n\t$(CC) $(CFLAGS) -c $< -o $@\n\n"
             f"example.elf: main.c {p}.h lib{p}.a\n\t$(CC) $(CFLAGS) main.c -L. -l{p} -lm $(LDFLAGS) -o $@\n\n"
             f"clean:\n\trm -f *.o lib{p}.a example.elf\n\n.PHONY: all clean\n")
 
@@ -288,6 +302,8 @@ def firmware_sources(config: SdhlConfig, target: Target, workspace_bytes: int,
         f"{p}_step.c": prelude + sources[f"{p}_step.c"],
         f"{p}_condense.c": sources[f"{p}_condense.c"],
         f"{p}_condense.h": sources[f"{p}_condense.h"],
+        f"{p}_abi.h": sources[f"{p}_abi.h"],
+        f"{p}_adapt.c": sources[f"{p}_adapt.c"],
         "main.c": example_main(config),
         "Makefile": _makefile(config, target),
         "README.txt": _readme(config, target, report),
@@ -465,14 +481,14 @@ def build_target(config: SdhlConfig, target_name: str, out: Path | None = None, 
     # the layout check: the header's indices, status codes, declarations and workspace size against the step's own
     ins, info, status = _layout()
     checks = "".join(f"_Static_assert({p.upper()}_{n} == {n}, \"{p}.h: {n} differs from the step\");\n"
-                     for n, _ in (*ins, *info, *status))
+                     for n, _ in (*ins, *info, *status, *_adapt_layout()))
     check = work / "layout_check.c"
     check.write_text(f'#include "{p}_step.c"\n#include "{p}.h"\n{checks}'
                      f'_Static_assert(sizeof(ws_t) == {p.upper()}_WORKSPACE_BYTES, "{p}.h: workspace size");\n')
     _run([target.cc, *target.cflags, f"-I{firmware.resolve()}", "-fsyntax-only", str(check.resolve())])
 
     objects = []
-    for unit in (f"{p}_step.c", f"{p}_condense.c"):
+    for unit in (f"{p}_step.c", f"{p}_condense.c", f"{p}_adapt.c"):
         obj = directory / unit.replace(".c", ".o")
         _run([target.cc, *target.cflags, *WARNINGS, *ANALYSIS_FLAGS, "-c", str((firmware / unit).resolve()),
               "-o", str(obj.resolve())], cwd=directory)

@@ -44,7 +44,7 @@ from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import ControllerInput
 
 from .eval_stats import mean_ci, paired_difference, pooled_relative_change
-from .metrics import PREDICTION_HORIZON_S, gaussian_scores, tree_prediction
+from .metrics import PREDICTION_HORIZON_S, binned_scores, gaussian_scores, gaussian_terms, tree_prediction
 from .profiles import DEFAULT_SETTLE, PAPER_GRID, PiecewiseAccelProfile, ReplayProfile, Scenario
 
 GRIDS = ("paper", "replay", "human", "hard")  # hard: hil_sim.hard (issue 13)
@@ -61,6 +61,7 @@ CASE2_CELL = (2, -6.0, 5.0)
 TREE_CELL = CASE2_CELL
 TREE_TIME_AFTER_SETTLE = 1.0  # s: the leader is braking hard, the background HV has just stopped braking
 SERIES_DECIMALS = 4
+PREDICTION_BIN_S = 10.0  # s: the human grid's prediction scores over time since the start, per bin
 NEGLIGIBLE_PCT = 0.5  # a relative change whose whole 95 % interval is inside +-0.5 % is called negligible
 
 
@@ -84,9 +85,16 @@ class Cell:
     human: Any = field(default=None, compare=False, repr=False)
 
     @property
+    def splice(self) -> tuple[int, float] | None:
+        """human: (the pair whose driver takes over, seconds into the window) of a spliced record."""
+        return None if self.human is None else self.human.splice
+
+    @property
     def id(self) -> str:
         if self.case == "human":
             assert self.window is not None  # set by human_cells
+            if self.splice is not None:
+                return f"human_p{self.pair}x{self.splice[0]}_t{self.window[0]:g}"
             return f"human_p{self.pair}_t{self.window[0]:g}"
         if self.case == "replay":
             assert self.window is not None  # set by replay_cells
@@ -97,6 +105,8 @@ class Cell:
     def label(self) -> str:
         if self.case in ("replay", "human"):
             assert self.window is not None
+            if self.splice is not None:
+                return f"pair {self.pair} then {self.splice[0]} at {self.splice[1]:g} s"
             return f"pair {self.pair} ({self.window[0]:g}-{self.window[1]:g} s)"
         if self.case == 1:
             return f"C1 ±{self.accel:g} m/s², ±{self.range:g} m/s"
@@ -107,6 +117,8 @@ class Cell:
                "window": list(self.window) if self.window else None}
         if self.source:
             out["source"] = self.source
+        if self.splice is not None:
+            out["splice"] = {"pair": self.splice[0], "t": self.splice[1]}
         return out
 
     def natural_duration(self, settle: float) -> float | None:
@@ -189,6 +201,7 @@ class Settings:
             "n_followers": self.n_followers,
             "spec_hash": spec_hash(config),
             "solver_sha256": self.solver_digest(spec.controller),
+            **({"adapt": True} if config.adapt and spec.controller == "sdhl" else {}),  # off: earlier ones hold
             "detail": spec.detail,
             "tree_time": self.tree_time if self._records_tree(spec) else None,
             **({} if self.safety else {"safety": False}),  # the default leaves earlier fingerprints valid
@@ -440,6 +453,11 @@ class LeaderPredictions:
               "radar_gap": gaussian_scores(rows[:, 3], rows[:, 4], truth["radar_gap"])}
         out["rmse_1s"] = {k: sc[k]["rmse"] for k in names}
         out["reached_horizon"] = float(np.mean(rows[:, 5] >= self.steps))
+        if controller != "baseline":
+            # the scores over time since the start of the record, in bins (sums: they add up over runs)
+            since = (rows[:, 0] - n0) * self.dt
+            out["over_time"] = {"bin_s": PREDICTION_BIN_S, **{k: binned_scores(since, *gaussian_terms(
+                rows[:, 1 + 2 * i], rows[:, 2 + 2 * i], truth[k]), PREDICTION_BIN_S) for i, k in enumerate(names)}}
         if controller == "baseline":
             out.update({k: None for k in ("nll_1s", "nll_median_1s", "coverage50_1s", "coverage90_1s")})
         else:

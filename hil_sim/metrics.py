@@ -390,6 +390,30 @@ def tree_prediction(tree: Mapping[str, Sequence[float]], steps: int, dt: float, 
     return mv, sv, mg, sg, int(depth.max())
 
 
+def gaussian_terms(mean: ArrayLike, sd: ArrayLike, truth: ArrayLike,
+                   floor: float = PREDICTION_SD_FLOOR) -> tuple[np.ndarray, np.ndarray]:
+    """Per prediction: the NLL (nats) of ``truth`` under N(mean, max(sd, floor)^2) and the standardised error
+    ``|truth - mean| / max(sd, floor)``."""
+    s = np.maximum(np.asarray(sd, dtype=float), floor)
+    z = np.abs(np.asarray(truth, dtype=float) - np.asarray(mean, dtype=float)) / s
+    return 0.5 * np.log(2.0 * math.pi * s * s) + 0.5 * z * z, z
+
+
+def binned_scores(t: ArrayLike, nll: ArrayLike, z: ArrayLike, bin_s: float) -> dict[str, list[float]]:
+    """Sums per bin of ``bin_s`` seconds of ``t`` (from 0): ``n``, ``nll`` (sum), ``in50`` and ``in90`` (counts
+    inside the central intervals), so that bins add up exactly over runs."""
+    tt = np.asarray(t, dtype=float)
+    if tt.size == 0:
+        return {"n": [], "nll": [], "in50": [], "in90": []}
+    idx = np.floor(tt / bin_s + 1e-9).astype(int)
+    nb = int(idx.max()) + 1
+    zz = np.asarray(z, dtype=float)
+    return {"n": np.bincount(idx, minlength=nb).astype(float).tolist(),
+            "nll": np.bincount(idx, weights=np.asarray(nll, dtype=float), minlength=nb).tolist(),
+            "in50": np.bincount(idx, weights=(zz <= Z50).astype(float), minlength=nb).tolist(),
+            "in90": np.bincount(idx, weights=(zz <= Z90).astype(float), minlength=nb).tolist()}
+
+
 def gaussian_scores(mean: ArrayLike, sd: ArrayLike, truth: ArrayLike,
                     floor: float = PREDICTION_SD_FLOOR) -> dict[str, Any]:
     """Mean NLL (nats) of ``truth`` under N(mean, max(sd, floor)^2), the fraction inside the central 50 % and 90 %
@@ -400,9 +424,7 @@ def gaussian_scores(mean: ArrayLike, sd: ArrayLike, truth: ArrayLike,
     if mu.size == 0:
         return {"n": 0, "nll": None, "nll_median": None, "coverage50": None, "coverage90": None, "rmse": None,
                 "degenerate": 0}
-    s = np.maximum(s_raw, floor)
-    z = np.abs(y - mu) / s
-    nll = 0.5 * np.log(2.0 * math.pi * s * s) + 0.5 * z * z
+    nll, z = gaussian_terms(mu, s_raw, y, floor)
     return {"n": int(mu.size), "nll": float(nll.mean()), "nll_median": float(np.median(nll)),
             "coverage50": float(np.mean(z <= Z50)), "coverage90": float(np.mean(z <= Z90)),
             "rmse": float(np.sqrt(np.mean((y - mu) ** 2))), "degenerate": int(np.count_nonzero(s_raw < floor))}

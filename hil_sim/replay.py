@@ -62,6 +62,8 @@ class HumanWindow:
     v_lead: tuple[float, ...]
     a_lead: tuple[float, ...]
     gap: tuple[float, ...]
+    # a spliced record (splice_windows): the pair whose driver takes over, and when (seconds into the window)
+    splice: tuple[int, float] | None = None
 
     @property
     def duration(self) -> float:
@@ -73,7 +75,8 @@ class HumanWindow:
         if n >= len(self.v_front):
             return self
         return HumanWindow(self.pair, self.start, self.dt, self.source, self.v_front[:n], self.v_lead[:n],
-                           self.a_lead[:n], self.gap[:n])
+                           self.a_lead[:n], self.gap[:n],
+                           self.splice if self.splice is None or self.splice[1] < seconds else None)
 
     def settle_steps(self, settle: float) -> int:
         return round(settle / self.dt)
@@ -128,3 +131,83 @@ def load_human_windows(paths: Sequence[str | Path], pair_ids: Sequence[int] | No
     """:func:`human_windows` of the pairs in ``paths`` (all, or ``pair_ids`` in that order), read and validated by
     :func:`hil_sim.calib_data.load_pairs` (its errors name file, pair and column)."""
     return human_windows(load_pairs(paths, pair_ids), window)
+
+
+# -- spliced records: the lead driver changes mid-run (issue 16) --------------------------------------------------
+
+SPLICE_BLEND_S = 3.0  # s: the second record's residual speed and gap offsets decay with this time constant
+MIN_SPLICE_PART = 30.0  # s: each driver drives at least this long
+
+
+def parse_splices(text: str, field: str = "--splice") -> list[tuple[int, int]]:
+    """``"A:B,C:D"`` -> [(A, B), (C, D)]: pair A's driver, then pair B's."""
+    out = []
+    for item in text.split(","):
+        parts = item.strip().split(":")
+        if len(parts) != 2 or not all(x.strip().isdigit() for x in parts):
+            raise ConfigError(field, f"must be a list of A:B pair ids, e.g. 2:3,6:7; got {item.strip()!r}")
+        a, b = (int(x) for x in parts)
+        if a == b:
+            raise ConfigError(field, f"{item.strip()}: a splice joins two different drivers")
+        out.append((a, b))
+    if not out:
+        raise ConfigError(field, "is empty")
+    return out
+
+
+def splice_windows(first: Pair, second: Pair, at: float, total: float) -> HumanWindow:
+    """Pair ``first``'s record for ``at`` seconds, then pair ``second``'s from the sample whose speeds and gap are
+    nearest to where ``first`` left off (the follower's speed weighs most), for up to ``total - at`` seconds.
+
+    The joint is smooth and self-consistent: the second record's residual offsets of the follower's speed and of
+    the gap decay with time constant :data:`SPLICE_BLEND_S`, the follower's acceleration and the front car's speed
+    carry the matching terms, so the gap still integrates the speed difference. ``splice`` names the second pair
+    and the time of the change."""
+    dt = first.dt
+    if abs(second.dt - dt) > 1e-9:
+        raise ConfigError("--splice", f"pairs {first.pair_id} and {second.pair_id} have different time steps")
+    na = round(at / dt)
+    if not (MIN_SPLICE_PART <= at and na < first.n):
+        raise ConfigError("--splice-at", f"pair {first.pair_id} ({first.duration:g} s) cannot give {at:g} s "
+                          f"(at least {MIN_SPLICE_PART:g} s)")
+    min_b = round(MIN_SPLICE_PART / dt)
+    if second.n <= min_b + 1:
+        raise ConfigError("--splice", f"pair {second.pair_id} is shorter than {MIN_SPLICE_PART:g} s")
+    vf, vl, g = first.v_follower[na], first.v_leader[na], first.gap[na]
+    cand = slice(0, second.n - min_b)
+    cost = (np.abs(second.v_follower[cand] - vf) + 0.5 * np.abs(second.v_leader[cand] - vl)
+            + 0.05 * np.abs(second.gap[cand] - g))
+    ib = int(np.argmin(cost))
+    nb = min(second.n - ib, round((total - at) / dt) + 1)
+    if nb <= min_b:
+        raise ConfigError("--window", f"a splice of {total:g} s leaves pair {second.pair_id} under "
+                          f"{MIN_SPLICE_PART:g} s")
+    tb = np.arange(1, nb) * dt  # the samples of the second record after the joint sample
+    decay = np.exp(-tb / SPLICE_BLEND_S)
+    dv = vf - second.v_follower[ib]
+    dg = g - second.gap[ib]
+    sl = slice(ib + 1, ib + nb)
+    v_lead = second.v_follower[sl] + dv * decay
+    a_lead = second.a_follower[sl] - dv / SPLICE_BLEND_S * decay
+    gap = second.gap[sl] + dg * decay
+    v_front = second.v_leader[sl] + dv * decay - dg / SPLICE_BLEND_S * decay
+    if not (np.all(gap > 0.0) and np.all(v_lead >= -1e-9) and np.all(v_front >= -1e-9)):
+        raise ConfigError("--splice", f"pairs {first.pair_id}:{second.pair_id} cannot be joined smoothly "
+                          "(a blended gap or speed leaves its range); choose another pair")
+    head = slice(0, na + 1)
+
+    def cat(x: np.ndarray, y: np.ndarray) -> tuple[float, ...]:
+        return tuple(float(u) for u in np.concatenate((x[head], np.maximum(y, 0.0))))
+
+    return HumanWindow(pair=first.pair_id, start=0.0, dt=dt, source="spliced",
+                       v_front=cat(first.v_leader, v_front), v_lead=cat(first.v_follower, v_lead),
+                       a_lead=cat(first.a_follower, a_lead), gap=cat(first.gap, gap),
+                       splice=(second.pair_id, round(na * dt, 6)))
+
+
+def load_spliced_windows(paths: Sequence[str | Path], splices: Sequence[tuple[int, int]], at: float,
+                         total: float = DEFAULT_HUMAN_WINDOW) -> list[HumanWindow]:
+    """:func:`splice_windows` for each (first, second) pair of ``splices``."""
+    ids = sorted({i for ab in splices for i in ab})
+    pairs = {p.pair_id: p for p in load_pairs(paths, ids)}
+    return [splice_windows(pairs[a], pairs[b], at, total) for a, b in splices]

@@ -580,6 +580,9 @@ class SilRun:
             "error": None,
         })
         m["safety"] = "on" if self.options.safety else "off"
+        # the online estimate of the leader model at the end of the run, per follower (None: adaptation off)
+        m["adaptation"] = [None if getattr(n.controller, "estimator", None) is None
+                           else n.controller.estimator.state() for n in self.nodes]
         m["safety_interventions"] = [n.stats.safety_interventions for n in self.nodes]
         m["safety_emergency_steps"] = [n.stats.safety_emergency for n in self.nodes]
         m["safety_uncertified_steps"] = [n.stats.safety_uncertified for n in self.nodes]

@@ -89,6 +89,10 @@ from .solver import DEFAULT_BUILD_DIR, Controller, StepResult
 from .state import ControllerInput
 
 _SOLVE_TIME_MAX_US = 1_000_000
+# A leader whose frames are missing this long is taken to be another one when they return (a platoon re-formed
+# behind a new lead car): the online estimate of the leader model restarts from the prior. Shorter outages (the
+# fault campaign's 1-3 s losses) keep it.
+ADAPT_RESET_S = 10.0
 # The identified lag (docs/safety.md): a step counts as evidence only if the measured acceleration moved by two
 # Accel steps, the command was this far from it (m/s^2), and its own lag is within this share of the estimate.
 _LAG_MOVED = 0.02
@@ -249,6 +253,11 @@ class ControllerNode:
         self.lag_tracker = LagTracker(self.safety.params) if self.safety is not None else None
         if self.safety is not None:
             self.stats.safety_assumed_lag = self.safety.tau_a
+        # online adaptation (Controller.estimator): a period without a step is a gap in its samples, and a leader
+        # lost for adapt_reset_periods is taken to be a new one (the estimate goes back to the prior)
+        self._stepped_last_tick = False
+        self._leader_lost_periods = 0
+        self.adapt_reset_periods = round(ADAPT_RESET_S / period_s)
         self._last_counter: dict[int, int] = {}
         self._last_tick_ns: int | None = None
         self._monitored: Sample | None = None
@@ -388,6 +397,10 @@ class ControllerNode:
         vmin, vmax = self.config.vehicle.a_min, self.config.vehicle.a_max
         plan: tuple[float, ...] = ()
         result: StepResult | None = None
+        stepped = False
+        self._leader_lost_periods = 0 if leader == "fresh" else self._leader_lost_periods + 1
+        if self._leader_lost_periods == self.adapt_reset_periods:
+            self.controller.reset_adaptation()
         ego_msg = self._latest[(EgoSensors, self.k)].message
         rr_msg = self._latest[(EgoRangeRate, self.k)].message
         shaper = self.fallback
@@ -406,6 +419,9 @@ class ControllerNode:
                 result = None
                 ok = False
             else:
+                if not self._stepped_last_tick:
+                    self.controller.interrupt()
+                stepped = True
                 s0 = self.cpu_clock()
                 result = self.controller.step(state)
                 solve_ns = self.cpu_clock() - s0
@@ -456,6 +472,7 @@ class ControllerNode:
             command = min(max(min(max(command, last - step), last + step), lo), hi)
         if self.safety is not None:
             command, plan = self._safe(command, plan, now_ns, ego)
+        self._stepped_last_tick = stepped
         self.last_result = result
         self.last_command = command
         self._sent.append((now_ns, command))

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..config import SdhlConfig, load_driver_params
+from ..config import SdhlConfig, load_driver_params, parse_adapt
 from ..errors import ConfigError
 from ..jsonio import dumps
 
@@ -24,6 +24,13 @@ def add_driver_params(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--driver-params", type=Path, default=None, metavar="paper|calibrated|FILE",
                         help="the leader model: 'paper' (Table 2, the default), 'calibrated' (fitted on the shared "
                              "recordings, shipped) or a params.json from `sdhl calibrate`")
+
+
+def add_adapt(parser: argparse.ArgumentParser, both: bool = False) -> None:
+    choices = ("on", "off", "both") if both else ("on", "off")
+    parser.add_argument("--adapt", choices=choices, default=None,
+                        help="online adaptation of the leader model to the actual driver (default: the params' "
+                             "'adapt', off)" + ("; both: SDHL with and without it, compared" if both else ""))
 
 
 def add_json(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +50,8 @@ def config_from_args(args: argparse.Namespace, controller: str | None = None) ->
         config = config.with_nodes(nodes)
     if getattr(args, "driver_params", None) is not None:
         config = load_driver_params(args.driver_params, config)
+    if getattr(args, "adapt", None) in ("on", "off"):
+        config = config.with_adapt(parse_adapt(args.adapt))
     return config
 
 

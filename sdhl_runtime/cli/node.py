@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
-from .common import add_build_dir, add_driver_params, add_json, config_from_args, print_json
+from .common import add_adapt, add_build_dir, add_driver_params, add_json, config_from_args, print_json
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -38,6 +38,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="verify the solver library, the DBC and the interface, then exit (0 all good, 1 not)")
     add_build_dir(p)
     add_driver_params(p)
+    add_adapt(p)
     add_json(p)
     p.set_defaults(func=run)
 
