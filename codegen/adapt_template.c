@@ -12,8 +12,9 @@
  *     without excitation (standstill, constant speed) is not used, and the information then fades to the prior
  *     with the slower time constant fade_s;
  *   - the noise: sigma0^2 is the forgetting mean of the squared 1 s-ahead errors of the leader's speed and radar
- *     gap, each divided by its predicted variance at sigma0 = 1 (the mean path and a linearised covariance of
- *     the same model the tree grows), also regularised towards the prior;
+ *     gap against the tree's own prediction (INFO_PRED_* of the step), each divided by the variance the tree gave
+ *     per unit sigma0 (with Gauss-Hermite branching the tree's spread is proportional to sigma0), also
+ *     regularised towards the prior; so sigma0 calibrates the distribution the controller plans against;
  *   - every parameter is clamped to the bounds of the options.
  * Nothing is allocated; the caller passes ${prefix}_adapt_size() bytes, set up by ${prefix}_adapt_init. */
 #include <math.h>
@@ -23,24 +24,22 @@
 
 #define MODEL $model_id
 #define NP (MODEL == 2 ? 4 : (MODEL == 1 ? 3 : 2)) /* regression coefficients */
-#define RING 64                                   /* the longest forecast horizon, steps */
+#define PRED_STEPS $pred_steps                     /* the step's prediction horizon (INFO_PRED_*), steps */
+#define RING PRED_STEPS
 
 static const double DT = $dt;
-static const double AMIN = $a_min;
-static const double AMAX = $a_max;
 /* the per-sample information of a typical regressor: u ~ 0.5, v ~ 10 m/s, r ~ 1 m/s, a ~ 0.5 m/s^2 */
 static const double TYPICAL[4] = {0.25, 100.0, 1.0, 0.25};
 
 typedef struct {
     double prior[DRV_LEN], opt[ADAPT_OPT_LEN];
     double rho, rho_fade, n_init, tanh_alpha;
-    int horizon;
     double D[NP], theta0[NP], R[NP * NP], b[NP], S, N;
     double cur[DRV_LEN];
     int have_prev;
     double prev[4];
     int ring_n, ring_head;
-    double ring[RING][4]; /* forecast of step k: speed, its unit variance, radar gap, its unit variance */
+    double ring[RING][4]; /* the tree's forecast of a step: speed, its variance per unit sigma0^2, gap, the same */
     double updates, frozen, scored;
 } adapt_t;
 
@@ -102,8 +101,7 @@ int ${prefix}_adapt_init(void *workspace, const double *in, const double *opt) {
     for (i = 0; i < DRV_LEN; ++i)
         if (!isfinite(in[IN_V0 + i])) return -1;
     if (!(opt[ADAPT_OPT_MEMORY_S] > DT && opt[ADAPT_OPT_FADE_S] > DT && opt[ADAPT_OPT_PRIOR_SAMPLES] > 0.0
-          && opt[ADAPT_OPT_V_MIN] > 0.0 && opt[ADAPT_OPT_EXCITATION] >= 0.0 && opt[ADAPT_OPT_Z2_CAP] > 0.0
-          && opt[ADAPT_OPT_HORIZON_S] >= DT && opt[ADAPT_OPT_HORIZON_S] <= RING * DT))
+          && opt[ADAPT_OPT_V_MIN] > 0.0 && opt[ADAPT_OPT_EXCITATION] >= 0.0 && opt[ADAPT_OPT_Z2_CAP] > 0.0))
         return -1;
     for (i = ADAPT_OPT_V0_LO; i < ADAPT_OPT_LEN; i += 2)
         if (!(opt[i] <= opt[i + 1])) return -1;
@@ -119,68 +117,11 @@ int ${prefix}_adapt_init(void *workspace, const double *in, const double *opt) {
     e->rho = 1.0 - DT / opt[ADAPT_OPT_MEMORY_S];
     e->rho_fade = 1.0 - DT / opt[ADAPT_OPT_FADE_S];
     e->n_init = opt[ADAPT_OPT_PRIOR_SAMPLES] + 1.0 / (1.0 - e->rho);
-    e->horizon = (int)lround(opt[ADAPT_OPT_HORIZON_S] / DT);
     e->tanh_alpha = tanh(e->prior[DRV_ALPHA]);
     for (i = 0; i < NP; ++i) e->D[i] = TYPICAL[i];
     theta_of(e, e->prior, e->theta0);
     ${prefix}_adapt_reset(e);
     return 0;
-}
-
-/* The mean path of the leader's speed and radar gap horizon steps ahead from (v, a, s, r) under the parameters
- * p, and their variances at sigma0 = 1 (the linearised covariance of (a, v, s), noise variance v dt per step
- * entering the acceleration), as the tree grows them (push_children / add_node of the step). */
-static void forecast(const adapt_t *e, const double *p, double v, double a, double s, double r, double *out) {
-    const double vhv = v + r, k = MODEL == 2 ? DT / p[DRV_TAU_R] : 1.0;
-    double P[9] = {0}, F[9], T[9];
-    int step, i, j, m;
-    for (step = 0; step < e->horizon; ++step) {
-        double z = s / p[DRV_SC] - p[DRV_ALPHA], ch = cosh(z);
-        double tgt = p[DRV_BETA] * (p[DRV_V0] / 2.0 * (tanh(z) + e->tanh_alpha) - v);
-        double gv = -p[DRV_BETA], gs = p[DRV_BETA] * p[DRV_V0] / 2.0 / (ch * ch) / p[DRV_SC];
-        double ka = MODEL == 2 ? 1.0 - k : 0.0, kt = MODEL == 2 ? k : 1.0, q, a_new;
-        if (MODEL >= 1) {
-            tgt += p[DRV_LAMBDA] * (vhv - v);
-            gv -= p[DRV_LAMBDA];
-            if (!(tgt >= AMIN && tgt <= AMAX)) gv = gs = 0.0;
-            tgt = clampd_(tgt, AMIN, AMAX);
-        }
-        F[0] = ka;
-        F[1] = kt * gv;
-        F[2] = kt * gs;
-        F[3] = DT * F[0];
-        F[4] = 1.0 + DT * F[1];
-        F[5] = DT * F[2];
-        F[6] = 0.0;
-        F[7] = -DT;
-        F[8] = 1.0;
-        for (i = 0; i < 3; ++i)
-            for (j = 0; j < 3; ++j) {
-                double acc = 0.0;
-                for (m = 0; m < 3; ++m) acc += F[i * 3 + m] * P[m * 3 + j];
-                T[i * 3 + j] = acc;
-            }
-        for (i = 0; i < 3; ++i)
-            for (j = 0; j < 3; ++j) {
-                double acc = 0.0;
-                for (m = 0; m < 3; ++m) acc += T[i * 3 + m] * F[j * 3 + m];
-                P[i * 3 + j] = acc;
-            }
-        q = (v > 0.0 ? v : 0.0) * DT;
-        P[0] += q;
-        P[1] += q * DT;
-        P[3] += q * DT;
-        P[4] += q * DT * DT;
-        a_new = MODEL == 2 ? a + k * (tgt - a) : tgt;
-        s = s + DT * (vhv - v);
-        v = v + DT * a_new;
-        if (v < 0.0) v = 0.0;
-        a = a_new;
-    }
-    out[0] = v;
-    out[1] = P[4];
-    out[2] = s;
-    out[3] = P[8];
 }
 
 /* Solve R th = b (R symmetric positive definite, NP x NP) by Cholesky; 0, or -1 if R is not positive definite. */
@@ -212,10 +153,11 @@ static int solve_spd(const double *R, const double *b, double *th) {
 }
 
 /* Take the leader sample of in[] (IN_VL, IN_AL, IN_RADAR_GAP, IN_RANGE_RATE) and write the parameters to use
- * now into in[IN_V0 .. IN_TAU_R]. Returns a bit set: 1 the mean dynamics were updated, 2 a 1 s forecast was
- * scored; -1 for a non-finite sample (then it is a gap: nothing is learnt, the parameters are written as they
- * are). */
-int ${prefix}_adapt_update(void *workspace, double *in) {
+ * now into in[IN_V0 .. IN_TAU_R]. prev_info: the info vector of the step that ran on the previous sample (its
+ * tree's prediction, INFO_PRED_*), or NULL when there was none. Returns a bit set: 1 the mean dynamics were
+ * updated, 2 a forecast was scored; -1 for a non-finite sample (then it is a gap: nothing is learnt, the
+ * parameters are written as they are). */
+int ${prefix}_adapt_update(void *workspace, double *in, const double *prev_info) {
     adapt_t *e = (adapt_t *)workspace;
     const double *o = e->opt;
     const double v = in[IN_VL], a = in[IN_AL], s = in[IN_RADAR_GAP], r = in[IN_RANGE_RATE];
@@ -226,23 +168,36 @@ int ${prefix}_adapt_update(void *workspace, double *in) {
         for (i = 0; i < DRV_LEN; ++i) in[IN_V0 + i] = e->cur[i];
         return -1;
     }
-    /* 1. the forecast made horizon steps ago, against this sample */
-    if (e->ring_n == e->horizon) {
-        const double *f = e->ring[e->ring_head];
-        if (f[1] > 0.0 && f[3] > 0.0) {
-            double zv = (v - f[0]) * (v - f[0]) / f[1], zs = (s - f[2]) * (s - f[2]) / f[3];
-            double z2 = 0.5 * ((zv < o[ADAPT_OPT_Z2_CAP] ? zv : o[ADAPT_OPT_Z2_CAP])
-                               + (zs < o[ADAPT_OPT_Z2_CAP] ? zs : o[ADAPT_OPT_Z2_CAP]));
-            e->S = e->rho * e->S + (1.0 - e->rho) * n0 * sig0 * sig0 + z2;
-            e->N = e->rho * e->N + (1.0 - e->rho) * n0 + 1.0;
-            e->scored += 1.0;
-            flags |= 2;
-        } else { /* a forecast from standstill has no spread to compare with: the evidence fades */
-            e->S = e->rho_fade * e->S + (1.0 - e->rho_fade) * e->n_init * sig0 * sig0;
-            e->N = e->rho_fade * e->N + (1.0 - e->rho_fade) * e->n_init;
+    if (e->have_prev) {
+        /* 1. the previous step's forecast joins the ring (not scored: none, from standstill, or no spread) */
+        double *f = e->ring[(e->ring_head + e->ring_n) % RING], used = e->cur[DRV_SIGMA0];
+        int usable = prev_info != NULL && e->prev[0] >= o[ADAPT_OPT_V_MIN] && used > 0.0;
+        for (i = 0; i < 4; ++i) usable = usable && isfinite(prev_info[INFO_PRED_V + i]);
+        f[0] = usable ? prev_info[INFO_PRED_V] : 0.0;
+        f[1] = usable ? (prev_info[INFO_PRED_SD_V] / used) * (prev_info[INFO_PRED_SD_V] / used) : 0.0;
+        f[2] = usable ? prev_info[INFO_PRED_GAP] : 0.0;
+        f[3] = usable ? (prev_info[INFO_PRED_SD_GAP] / used) * (prev_info[INFO_PRED_SD_GAP] / used) : 0.0;
+        e->ring_n += 1;
+        /* 2. the forecast made PRED_STEPS steps ago, against this sample */
+        if (e->ring_n == PRED_STEPS) { /* the oldest, made PRED_STEPS steps ago, predicts this sample */
+            const double *g = e->ring[e->ring_head];
+            if (g[1] > 0.0 && g[3] > 0.0) {
+                double zv = (v - g[0]) * (v - g[0]) / g[1], zs = (s - g[2]) * (s - g[2]) / g[3];
+                double z2 = 0.5 * ((zv < o[ADAPT_OPT_Z2_CAP] ? zv : o[ADAPT_OPT_Z2_CAP])
+                                   + (zs < o[ADAPT_OPT_Z2_CAP] ? zs : o[ADAPT_OPT_Z2_CAP]));
+                e->S = e->rho * e->S + (1.0 - e->rho) * n0 * sig0 * sig0 + z2;
+                e->N = e->rho * e->N + (1.0 - e->rho) * n0 + 1.0;
+                e->scored += 1.0;
+                flags |= 2;
+            } else { /* no forecast to compare with: the evidence fades */
+                e->S = e->rho_fade * e->S + (1.0 - e->rho_fade) * e->n_init * sig0 * sig0;
+                e->N = e->rho_fade * e->N + (1.0 - e->rho_fade) * e->n_init;
+            }
+            e->ring_head = (e->ring_head + 1) % RING;
+            e->ring_n -= 1;
         }
     }
-    /* 2. the mean dynamics from the last transition */
+    /* 3. the mean dynamics from the last transition */
     if (e->have_prev) {
         const double pv = e->prev[0], pa = e->prev[1], ps = e->prev[2], pr = e->prev[3], ex = o[ADAPT_OPT_EXCITATION];
         int informative = pv >= o[ADAPT_OPT_V_MIN] && (fabs(pa) > ex || fabs(a) > ex || fabs(pr) > 4.0 * ex);
@@ -271,22 +226,12 @@ int ${prefix}_adapt_update(void *workspace, double *in) {
             e->frozen += 1.0;
         }
     }
-    /* 3. the parameters */
+    /* 4. the parameters */
     if (o[ADAPT_OPT_ADAPT_MEAN] != 0.0) {
         double th[NP];
         if (solve_spd(e->R, e->b, th) == 0) params_of(e, th);
     }
     e->cur[DRV_SIGMA0] = clampd_(sqrt(e->S / e->N), o[ADAPT_OPT_SIGMA0_LO], o[ADAPT_OPT_SIGMA0_HI]);
-    /* 4. this step's forecast, behind the others (when the ring is full, the oldest was scored above) */
-    {
-        double *f = e->ring[(e->ring_head + e->ring_n) % RING];
-        forecast(e, e->cur, v, a, s, r, f);
-        if (v < o[ADAPT_OPT_V_MIN]) f[1] = f[3] = 0.0; /* from standstill: not scored (the start is no noise) */
-        if (e->ring_n < e->horizon)
-            e->ring_n += 1;
-        else
-            e->ring_head = (e->ring_head + 1) % RING;
-    }
     e->have_prev = 1;
     e->prev[0] = v;
     e->prev[1] = a;
@@ -297,7 +242,7 @@ int ${prefix}_adapt_update(void *workspace, double *in) {
 }
 
 /* The estimator's state into out[ADAPT_STATE_LEN]: the parameters in use, the counts of updated, frozen and
- * scored steps, and the latest 1 s forecast (speed, its unit variance, radar gap, its unit variance). */
+ * scored steps, and the newest forecast in the ring (speed, its variance per unit sigma0^2, gap, the same). */
 void ${prefix}_adapt_state(const void *workspace, double *out) {
     const adapt_t *e = (const adapt_t *)workspace;
     int i, last = (e->ring_head + e->ring_n - 1 + RING) % RING;

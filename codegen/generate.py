@@ -24,6 +24,8 @@ from sdhl_runtime.config import (BRANCHINGS, GENERATOR_VERSION, ISO15622_ENVELOP
 from sdhl_runtime.driver_model import gauss_hermite
 from sdhl_runtime.errors import InternalError
 
+from sdhl_runtime.solver import PRED_HORIZON_S
+
 from .abi import abi_header
 from .model import GAP_ERR_PRED, LinearModel
 
@@ -66,6 +68,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         gh_z=_c_list(gauss_hermite(d.n_branches)[0]),
         gh_w=_c_list(gauss_hermite(d.n_branches)[1]),
         baseline=1 if config.controller == "baseline" else 0,
+        pred_steps=round(PRED_HORIZON_S / v.dt),
         dt=repr(v.dt),
         a_min=repr(v.a_min),
         a_max=repr(v.a_max),
@@ -99,7 +102,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         generator_version=GENERATOR_VERSION, spec_hash=spec_hash(config), prefix=prefix)
     adapt = Template(ADAPT_TEMPLATE.read_text()).substitute(
         generator_version=GENERATOR_VERSION, spec_hash=spec_hash(config), prefix=prefix,
-        model_id=MODELS.index(d.model), dt=repr(v.dt), a_min=repr(v.a_min), a_max=repr(v.a_max))
+        model_id=MODELS.index(d.model), dt=repr(v.dt), pred_steps=round(PRED_HORIZON_S / v.dt))
     return {
         # CasADi's fixed calling convention passes work arrays this function does not need
         f"{prefix}_condense.c": banner + '#pragma GCC diagnostic ignored "-Wunused-parameter"\n' + cond_c,

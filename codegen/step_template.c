@@ -47,6 +47,7 @@
 #define RISK_CVAR $risk_cvar
 #define NV (N_H + RISK_CVAR)     /* QP variables before the slacks: the inputs, and eta */
 #define NCAND (1 + M_INT * NMAX)
+#define PRED_STEPS $pred_steps /* the leader prediction's horizon in steps (INFO_PRED_*) */
 #define BASELINE $baseline      /* 1: single deterministic branch, no hinge (HL-CACC) */
 
 static const double DT = $dt;
@@ -113,6 +114,7 @@ typedef struct {
     /* the distribution of each node's children (eq. 13-14): moments, and the upper tails of the interior
      * edges 1..m-1 (the outer two are computed only when an end interval is added, see cand_value) */
     double kid_mean[NMAX], kid_sd[NMAX], kid_tail[NMAX][M_INT + 1];
+    double pred_csum[NMAX]; /* predict_leader: the children's summed probability per node */
     /* v_op at the radar gap of a node's children, which all children of one parent share */
     double kid_vop[NMAX];
     unsigned char kid_vop_ok[NMAX];
@@ -412,6 +414,42 @@ static void grow_tree(ws_t *w, const double *in) {
         add_node(w, w->cand_parent[c], w->cand_p[c], w->cand_prob[c], a, pred_accel(in, d, a), v_hv);
         push_children(w, n);
     }
+}
+
+/* The tree's leader PRED_STEPS ahead: each node at that depth with its realisation probability, each shallower
+ * one with its residual mass (its probability minus its children's), moved on from its depth with its leader
+ * acceleration held (the speed stopping at 0) and the background HV at its current speed; out = mean and
+ * standard deviation of the speed and of the radar gap of that mixture (hil_sim.metrics.tree_prediction). */
+static void predict_leader(ws_t *w, double *out) {
+    double *csum = w->pred_csum;
+    double sw = 0.0, mv = 0.0, mg = 0.0, vv = 0.0, vg = 0.0;
+    int i;
+    for (i = 0; i < w->n_nodes; ++i) csum[i] = 0.0;
+    for (i = 1; i < w->n_nodes; ++i) csum[w->parent[i]] += w->prob[i];
+    for (i = 0; i < w->n_nodes; ++i) {
+        double mass, tau, t_run, v = w->v_leader[i], a = w->a_leader[i], v_end, gap_end, dm, dv, dg;
+        if (w->depth[i] > PRED_STEPS) continue;
+        mass = w->depth[i] == PRED_STEPS ? w->prob[i] : w->prob[i] - csum[i];
+        if (!(mass > 0.0)) continue;
+        tau = (PRED_STEPS - w->depth[i]) * DT;
+        t_run = (a < 0.0 && v / -a < tau) ? v / -a : tau;
+        v_end = v + a * t_run;
+        if (v_end < 0.0) v_end = 0.0;
+        gap_end = w->radar_gap[i] + w->v_hv * tau - (v * t_run + 0.5 * a * t_run * t_run);
+        /* West's running weighted mean and variance: one pass, no second loop over the nodes */
+        sw += mass;
+        dm = mass / sw;
+        dv = v_end - mv;
+        dg = gap_end - mg;
+        mv += dm * dv;
+        mg += dm * dg;
+        vv += mass * dv * (v_end - mv);
+        vg += mass * dg * (gap_end - mg);
+    }
+    out[0] = mv;
+    out[1] = sw > 0.0 && vv > 0.0 ? sqrt(vv / sw) : 0.0;
+    out[2] = mg;
+    out[3] = sw > 0.0 && vg > 0.0 ? sqrt(vg / sw) : 0.0;
 }
 
 /* ---------------------------------------------------------------- aggregates, condensing, hinge rows */
@@ -933,6 +971,7 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     x0[4] = in[IN_A];
     ${prefix}_command_bounds(in[IN_V], &w->lb, &w->ub);
     grow_tree(w, in);
+    predict_leader(w, info + INFO_PRED_V);
     t1 = now_us();
     aggregate(w);
     condense(w);

@@ -44,7 +44,7 @@ from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import ControllerInput
 
 from .eval_stats import mean_ci, paired_difference, pooled_relative_change
-from .metrics import PREDICTION_HORIZON_S, binned_scores, gaussian_scores, gaussian_terms, tree_prediction
+from .metrics import PREDICTION_HORIZON_S, binned_scores, gaussian_scores, gaussian_terms
 from .profiles import DEFAULT_SETTLE, PAPER_GRID, PiecewiseAccelProfile, ReplayProfile, Scenario
 
 GRIDS = ("paper", "replay", "human", "hard")  # hard: hil_sim.hard (issue 13)
@@ -418,19 +418,28 @@ class LeaderPredictions:
     """
 
     def __init__(self, dt: float, horizon_s: float = PREDICTION_HORIZON_S) -> None:
+        from sdhl_runtime.solver import PRED_HORIZON_S
+
+        if abs(horizon_s - PRED_HORIZON_S) > 1e-12:
+            raise ValueError(f"the compiled step predicts {PRED_HORIZON_S:g} s ahead, not {horizon_s:g} s")
         self.dt = dt
         self.steps = round(horizon_s / self.dt)
         self.horizon_s = horizon_s
         self.rows: list[tuple[int, float, float, float, float, int]] = []
+        # with adaptation on: the leader model follower 1's tree was grown with, once per second
+        self.params: list[tuple[int, tuple[float, ...]]] = []
+        self._every = max(round(1.0 / dt), 1)
 
     def observe(self, n: int, sil: Any) -> None:
         node = sil.nodes[0]
         result, state = node.last_result, node.last_input
         if node.mode != Mode.SDHL or result is None or not result.ok or state is None:
             return  # no SMPC step applied this period (ACC, STOP, a failed or discarded solve)
-        pred = tree_prediction(node.controller.tree(), self.steps, self.dt,
-                               state.v_leader + state.leader_range_rate, state.a_leader)
-        self.rows.append((n, *pred))
+        # the step's own INFO_PRED_* (the mixture of hil_sim.metrics.tree_prediction, computed in C; a test holds
+        # the two equal), at the step's horizon
+        self.rows.append((n, *result.prediction, result.depth))
+        if n % self._every == 0 and getattr(node.controller, "estimator", None) is not None:
+            self.params.append((n, node.controller.driver))
 
     def scores(self, traj: Any, t_start: float, controller: str) -> dict[str, Any]:
         """``{"nll_1s", "coverage50_1s", "coverage90_1s"}`` (each ``{"v_leader", "radar_gap"}``; None for the
@@ -453,6 +462,12 @@ class LeaderPredictions:
               "radar_gap": gaussian_scores(rows[:, 3], rows[:, 4], truth["radar_gap"])}
         out["rmse_1s"] = {k: sc[k]["rmse"] for k in names}
         out["reached_horizon"] = float(np.mean(rows[:, 5] >= self.steps))
+        if self.params:
+            from sdhl_runtime.solver import DRIVER_PARAMS
+
+            keep = [(k, p) for k, p in self.params if k >= n0]
+            out["adaptation_series"] = {"t": [round((k - n0) * self.dt, 6) for k, _ in keep],
+                                        **{name: [p[i] for _, p in keep] for i, name in enumerate(DRIVER_PARAMS)}}
         if controller != "baseline":
             # the scores over time since the start of the record, in bins (sums: they add up over runs)
             since = (rows[:, 0] - n0) * self.dt

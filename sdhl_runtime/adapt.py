@@ -19,9 +19,9 @@ from .errors import ConfigError, SolverError
 
 # the options vector of <prefix>_adapt_init (AdaptOptions' fields, bounds as lo/hi pairs)
 (ADAPT_OPT_MEMORY_S, ADAPT_OPT_FADE_S, ADAPT_OPT_PRIOR_SAMPLES, ADAPT_OPT_V_MIN, ADAPT_OPT_EXCITATION,
- ADAPT_OPT_HORIZON_S, ADAPT_OPT_Z2_CAP, ADAPT_OPT_ADAPT_MEAN, ADAPT_OPT_V0_LO, ADAPT_OPT_V0_HI, ADAPT_OPT_BETA_LO,
- ADAPT_OPT_BETA_HI, ADAPT_OPT_LAM_LO, ADAPT_OPT_LAM_HI, ADAPT_OPT_TAU_R_LO, ADAPT_OPT_TAU_R_HI, ADAPT_OPT_SIGMA0_LO,
- ADAPT_OPT_SIGMA0_HI, ADAPT_OPT_LEN) = range(19)
+ ADAPT_OPT_Z2_CAP, ADAPT_OPT_ADAPT_MEAN, ADAPT_OPT_V0_LO, ADAPT_OPT_V0_HI, ADAPT_OPT_BETA_LO, ADAPT_OPT_BETA_HI,
+ ADAPT_OPT_LAM_LO, ADAPT_OPT_LAM_HI, ADAPT_OPT_TAU_R_LO, ADAPT_OPT_TAU_R_HI, ADAPT_OPT_SIGMA0_LO, ADAPT_OPT_SIGMA0_HI,
+ ADAPT_OPT_LEN) = range(18)
 # the state vector of <prefix>_adapt_state
 ADAPT_STATE_PARAMS, ADAPT_STATE_UPDATES, ADAPT_STATE_FROZEN, ADAPT_STATE_SCORED, ADAPT_STATE_FORECAST = 0, 7, 8, 9, 10
 ADAPT_STATE_LEN = ADAPT_STATE_FORECAST + 4
@@ -37,7 +37,6 @@ class AdaptOptions:
     prior_samples: float = 30.0  # weight of the prior that forgetting keeps (in samples)
     v_min: float = 1.0  # m/s, below it the leader is at standstill: no information on the dynamics
     excitation: float = 0.05  # m/s^2; a sample with |a| and |a_next| below it and |range rate| below 4x is unused
-    horizon_s: float = 1.0  # s, the horizon of the forecasts that calibrate sigma0
     z2_cap: float = 25.0  # cap on a squared standardised error (5 sigma): one glitch moves sigma0 by little
     adapt_mean: bool = True  # False: only sigma0 is adapted
     v0: tuple[float, float] = (5.0, 50.0)  # m/s
@@ -47,7 +46,7 @@ class AdaptOptions:
     sigma0: tuple[float, float] = (0.02, 3.0)  # sqrt(m)/s
 
     def __post_init__(self) -> None:
-        for name in ("memory_s", "fade_s", "prior_samples", "v_min", "horizon_s", "z2_cap"):
+        for name in ("memory_s", "fade_s", "prior_samples", "v_min", "z2_cap"):
             positive_number(f"adapt.{name}", getattr(self, name))
         non_negative_number("adapt.excitation", self.excitation)
         for name in ("v0", "beta", "lam", "tau_r", "sigma0"):
@@ -56,8 +55,8 @@ class AdaptOptions:
                 raise ConfigError(f"adapt.{name}", f"bounds must satisfy 0 < lo <= hi, got {(lo, hi)}")
 
     def vector(self) -> list[float]:
-        head = [self.memory_s, self.fade_s, self.prior_samples, self.v_min, self.excitation, self.horizon_s,
-                self.z2_cap, 1.0 if self.adapt_mean else 0.0]
+        head = [self.memory_s, self.fade_s, self.prior_samples, self.v_min, self.excitation, self.z2_cap,
+                1.0 if self.adapt_mean else 0.0]
         return [*head, *self.v0, *self.beta, *self.lam, *self.tau_r, *self.sigma0]
 
     def replace(self, **changes: Any) -> "AdaptOptions":
@@ -68,7 +67,7 @@ class OnlineEstimator:
     """The compiled estimator of one Controller: its workspace and the bound C calls (loaded from the solver
     library). ``update`` reads the leader sample from, and writes the parameters into, the step's input buffer."""
 
-    def __init__(self, lib: Any, prefix: str, in_buf: Any, options: AdaptOptions | None = None) -> None:
+    def __init__(self, lib: Any, prefix: str, in_buf: Any, info_buf: Any, options: AdaptOptions | None = None) -> None:
         try:
             fn = {n: getattr(lib, f"{prefix}_adapt_{n}") for n in ("size", "init", "reset", "interrupt", "update",
                                                                       "state")}
@@ -81,18 +80,21 @@ class OnlineEstimator:
         self._state = (ctypes.c_double * ADAPT_STATE_LEN)()
         ws, buf = ctypes.addressof(self._ws), ctypes.addressof(in_buf)
         for name in ("init", "update", "reset", "interrupt", "state"):
-            fn[name].argtypes = {"init": (ctypes.c_void_p,) * 3, "update": (ctypes.c_void_p,) * 2,
+            fn[name].argtypes = {"init": (ctypes.c_void_p,) * 3, "update": (ctypes.c_void_p,) * 3,
                                  "state": (ctypes.c_void_p,) * 2}.get(name, (ctypes.c_void_p,))
         fn["update"].restype = ctypes.c_int
         fn["init"].restype = ctypes.c_int
         if fn["init"](ws, buf, ctypes.addressof(self._opt)) != 0:
             raise ConfigError("adapt", f"the estimator refused its prior or options {self.options}")
-        self._update, self._update_args = fn["update"], (ws, buf)
+        # with the previous step's info (its tree's 1 s prediction), or without (None: no step ran on the last sample)
+        self._update = fn["update"]
+        self._with_info, self._without_info = (ws, buf, ctypes.addressof(info_buf)), (ws, buf, None)
         self._reset, self._interrupt, self._state_fn, self._ws_addr = fn["reset"], fn["interrupt"], fn["state"], ws
 
-    def update(self) -> int:
-        """One sample (the leader fields of the input buffer): the flags of the C call."""
-        return self._update(*self._update_args)
+    def update(self, previous_step: bool = True) -> int:
+        """One sample (the leader fields of the input buffer): the flags of the C call. ``previous_step``: the info
+        buffer holds the step that ran on the previous sample."""
+        return self._update(*(self._with_info if previous_step else self._without_info))
 
     def interrupt(self) -> None:
         """The next sample does not follow the last one (the step was not run for a period)."""
@@ -110,4 +112,4 @@ class OnlineEstimator:
         return {"params": dict(zip(DRIVER_PARAMS, st[ADAPT_STATE_PARAMS:ADAPT_STATE_PARAMS + len(DRIVER_PARAMS)])),
                 "updates": int(st[ADAPT_STATE_UPDATES]), "frozen": int(st[ADAPT_STATE_FROZEN]),
                 "scored": int(st[ADAPT_STATE_SCORED]),
-                "forecast": tuple(st[ADAPT_STATE_FORECAST:ADAPT_STATE_FORECAST + 4])}
+                "forecast": tuple(st[ADAPT_STATE_FORECAST:ADAPT_STATE_FORECAST + 4])}  # newest in the ring

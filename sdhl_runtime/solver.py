@@ -33,9 +33,14 @@ DRV_V0, DRV_BETA, DRV_SC, DRV_ALPHA, DRV_SIGMA0, DRV_LAMBDA, DRV_TAU_R, DRV_LEN 
 (INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
  INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0) = range(11)
 INFO_KKT, INFO_SOLVER, INFO_PRIMARY_STATUS = INFO_X0 + 5, INFO_X0 + 6, INFO_X0 + 7
-INFO_LEN = INFO_X0 + 8
+# the tree's prediction of the leader PRED_HORIZON_S ahead: mean and standard deviation of its speed and radar gap
+# (the residual-mass mixture of hil_sim.metrics.tree_prediction, moment-matched)
+INFO_PRED_V, INFO_PRED_SD_V, INFO_PRED_GAP, INFO_PRED_SD_GAP = INFO_X0 + 8, INFO_X0 + 9, INFO_X0 + 10, INFO_X0 + 11
+INFO_LEN = INFO_X0 + 12
+PRED_HORIZON_S = 1.0
 SOLVER_NAMES = {0: "ipm", 1: "daqp"}
 STATUS_NAMES = {0: "ok", 1: "max_iter", 2: "numerical", 3: "bad_input"}
+_ST_BAD_INPUT = 3
 TREE_FIELDS = ("parent", "depth", "prob", "a_leader", "a_pred", "v_leader", "radar_gap", "p_branch")
 
 _DP = ctypes.POINTER(ctypes.c_double)
@@ -60,6 +65,8 @@ class StepResult:
     # the largest scaled KKT residual of the returned QP solution (stationarity, primal, complementarity)
     kkt_residual: float = math.nan
     solver: str = "ipm"  # the QP solver whose solution was returned: "ipm", or "daqp" (the backup)
+    # the tree's leader PRED_HORIZON_S ahead: (mean speed, its sd, mean radar gap, its sd)
+    prediction: tuple[float, float, float, float] = (math.nan,) * 4
 
     @property
     def ok(self) -> bool:
@@ -190,16 +197,18 @@ class Controller:
         # the online estimator of the leader model (config.adapt; the baseline has no leader model to adapt)
         self.estimator: OnlineEstimator | None = None
         if self.config.adapt and self.config.controller == "sdhl":
-            self.estimator = OnlineEstimator(lib, prefix, self._in, adapt_options)
+            self.estimator = OnlineEstimator(lib, prefix, self._in, self._info, adapt_options)
+        self._info_valid = False  # the info buffer holds a step on the sample before this one
 
     # -- the hot path ---------------------------------------------------------------------------------------
 
     def step(self, s: ControllerInput) -> StepResult:
         """One control step. ``s`` must already be validated (``state.from_mapping`` or ``validate()``)."""
         write_input(self._in, s, self.horizon)
-        if self.estimator is not None:
-            self.estimator.update()  # the leader sample just written in, the parameters written back
+        if self.estimator is not None:  # the leader sample just written in, the parameters written back
+            self.estimator.update(self._info_valid)
         code = self._step(*self._args)
+        self._info_valid = code != _ST_BAD_INPUT  # (a refused input leaves the info's prediction as it was)
         info = self._info
         u = self._U[:]
         if code != 0 or not math.isfinite(u[0]):
@@ -208,7 +217,7 @@ class Controller:
         return StepResult(u[0], tuple(u), info[INFO_OBJECTIVE], "ok", int(info[INFO_ITERS]), int(info[INFO_NODES]),
                           int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE], info[INFO_T_CONDENSE],
                           info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]), info[INFO_KKT],
-                          SOLVER_NAMES[int(info[INFO_SOLVER])])
+                          SOLVER_NAMES[int(info[INFO_SOLVER])], tuple(info[INFO_PRED_V:INFO_PRED_SD_GAP + 1]))
 
     def _fallback_result(self, s: ControllerInput, reason: str, info: Any) -> StepResult:
         # The ACC law of fallback.py without a history: as on entering ACC (the reference is the current gap, so
@@ -230,6 +239,7 @@ class Controller:
     def interrupt(self) -> None:
         """Say that the next step does not follow the last one (no step ran for a period): the estimator, if any,
         pairs no samples across the gap."""
+        self._info_valid = False
         if self.estimator is not None:
             self.estimator.interrupt()
 

@@ -38,7 +38,7 @@ class Estimator:
         self.n_init = self.opt.prior_samples + 1.0 / (1.0 - self.rho)
         self.D = np.diag([TYPICAL[n] for n in self.names])
         self.theta0 = self._theta_of(self.prior)
-        self.H = round(self.opt.horizon_s / self.dt)
+        self.H = round(1.0 / self.dt)  # the step's prediction horizon (PRED_HORIZON_S)
         self.reset()
 
     # parameters <-> regression coefficients
@@ -71,7 +71,7 @@ class Estimator:
         self.N = self.n_init
         self.params = dict(self.prior)
         self.prev = None
-        self.ring: list = []  # (v_hat, var_v, s_hat, var_s) of the last H steps, oldest first
+        self.ring: list = []  # the tree's forecasts (v_hat, var_v, s_hat, var_s per unit sigma0^2), oldest first
         self.updates = self.frozen = self.scored = 0
 
     def interrupt(self) -> None:
@@ -87,54 +87,33 @@ class Estimator:
         vals = {"u": self.u(s), "v": v, "r": r, "a": a}
         return np.array([vals[n] for n in self.names])
 
-    def forecast(self, x, p: dict) -> tuple[float, float, float, float]:
-        """Mean path and unit-noise variances of the leader's speed and radar gap H steps ahead."""
-        v, a, s, r = x
-        vhv = v + r
-        k = self.dt / p["tau_r"] if self.m == 2 else 1.0
-        P = np.zeros((3, 3))  # (a, v, s)
-        for _ in range(self.H):
-            z = s / p["s_c"] - p["alpha"]
-            tgt = p["beta"] * (p["v0"] / 2.0 * (math.tanh(z) + math.tanh(p["alpha"])) - v)
-            gv, gs = -p["beta"], p["beta"] * p["v0"] / 2.0 / math.cosh(z) ** 2 / p["s_c"]
-            if self.m >= 1:
-                tgt += p["lam"] * (vhv - v)
-                gv -= p["lam"]
-                if not self.a_min <= tgt <= self.a_max:
-                    gv = gs = 0.0
-                tgt = clamp(tgt, self.a_min, self.a_max)
-            ka = (1.0 - k) if self.m == 2 else 0.0
-            kt = k if self.m == 2 else 1.0
-            F = np.array([[ka, kt * gv, kt * gs], [0.0, 0.0, 0.0], [0.0, -self.dt, 1.0]])
-            F[1] = np.array([0.0, 1.0, 0.0]) + self.dt * F[0]
-            q = max(v, 0.0) * self.dt
-            Q = np.array([[1.0, self.dt, 0.0], [self.dt, self.dt ** 2, 0.0], [0.0, 0.0, 0.0]]) * q
-            P = F @ P @ F.T + Q
-            a_new = a + k * (tgt - a) if self.m == 2 else tgt
-            s = s + self.dt * (vhv - v)
-            v = max(v + self.dt * a_new, 0.0)
-            a = a_new
-        return v, P[1, 1], s, P[2, 2]
-
-    def update(self, x) -> dict:
-        """Take the leader sample ``x = (v, a, radar_gap, range_rate)``; return the parameters to use now."""
+    def update(self, x, prev_prediction=None) -> dict:
+        """Take the leader sample ``x = (v, a, radar_gap, range_rate)`` and the tree's prediction of the step on the
+        previous sample (mean speed, its sd, mean gap, its sd; None: no step); return the parameters to use now."""
         o = self.opt
         v, a, s, r = x
-        # 1. score the forecast made H steps ago
-        if len(self.ring) == self.H:
-            vh, varv, sh, vars_ = self.ring[0]
-            if varv > 0.0 and vars_ > 0.0:
-                z2 = 0.5 * (min((v - vh) ** 2 / varv, o.z2_cap) + min((s - sh) ** 2 / vars_, o.z2_cap))
-                self.S = self.rho * self.S + (1 - self.rho) * o.prior_samples * self.prior["sigma0"] ** 2 + z2
-                self.N = self.rho * self.N + (1 - self.rho) * o.prior_samples + 1.0
-                self.scored += 1
-            else:  # a forecast from standstill has no spread to compare with: the evidence fades
-                f = self.rho_fade
-                self.S = f * self.S + (1 - f) * self.n_init * self.prior["sigma0"] ** 2
-                self.N = f * self.N + (1 - f) * self.n_init
-        # 2. the mean dynamics from the last transition
-        informative = False
         if self.prev is not None:
+            # 1. the previous step's forecast joins the ring, per unit sigma0
+            used = self.params["sigma0"]
+            ok = prev_prediction is not None and self.prev[0] >= o.v_min and used > 0.0
+            if ok:
+                mv, sv, mg, sg = prev_prediction
+                self.ring.append((mv, (sv / used) ** 2, mg, (sg / used) ** 2))
+            else:
+                self.ring.append((0.0, 0.0, 0.0, 0.0))
+            # 2. the one made H steps ago, against this sample
+            if len(self.ring) == self.H:
+                vh, varv, sh, vars_ = self.ring.pop(0)
+                if varv > 0.0 and vars_ > 0.0:
+                    z2 = 0.5 * (min((v - vh) ** 2 / varv, o.z2_cap) + min((s - sh) ** 2 / vars_, o.z2_cap))
+                    self.S = self.rho * self.S + (1 - self.rho) * o.prior_samples * self.prior["sigma0"] ** 2 + z2
+                    self.N = self.rho * self.N + (1 - self.rho) * o.prior_samples + 1.0
+                    self.scored += 1
+                else:
+                    f = self.rho_fade
+                    self.S = f * self.S + (1 - f) * self.n_init * self.prior["sigma0"] ** 2
+                    self.N = f * self.N + (1 - f) * self.n_init
+            # 3. the mean dynamics from the last transition
             pv, pa, ps, pr = self.prev
             informative = pv >= o.v_min and (abs(pa) > o.excitation or abs(a) > o.excitation
                                              or abs(pr) > 4 * o.excitation)
@@ -145,19 +124,14 @@ class Estimator:
                 self.R = self.rho * self.R + (1 - self.rho) * o.prior_samples * self.D + w * np.outer(phi, phi)
                 self.b = self.rho * self.b + (1 - self.rho) * o.prior_samples * self.D @ self.theta0 + w * phi * y
                 self.updates += 1
-        if self.prev is not None and not informative:
-            f = self.rho_fade
-            self.R = f * self.R + (1 - f) * self.n_init * self.D
-            self.b = f * self.b + (1 - f) * self.n_init * self.D @ self.theta0
-            self.frozen += 1
-        # 3. the parameters
+            elif not informative:
+                f = self.rho_fade
+                self.R = f * self.R + (1 - f) * self.n_init * self.D
+                self.b = f * self.b + (1 - f) * self.n_init * self.D @ self.theta0
+                self.frozen += 1
+        # 4. the parameters
         p = self._params_of(np.linalg.solve(self.R, self.b)) if o.adapt_mean else dict(self.prior)
         p["sigma0"] = clamp(math.sqrt(self.S / self.N), *o.sigma0)
         self.params = p
-        # 4. this step's forecast
-        fc = self.forecast(x, p)
-        self.ring.append(fc if v >= o.v_min else (fc[0], 0.0, fc[2], 0.0))
-        if len(self.ring) > self.H:
-            self.ring.pop(0)
         self.prev = x
         return p

@@ -115,7 +115,7 @@ def _prior(ctrl: Controller) -> dict[str, float]:
 
 @pytest.mark.parametrize("model, options", [
     ("ou_fvdm", AdaptOptions()),
-    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, horizon_s=0.5)),
+    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0)),
     ("ou_fvdm", AdaptOptions(adapt_mean=False)),
     ("fvdm", AdaptOptions()),
     ("paper", AdaptOptions()),
@@ -128,18 +128,20 @@ def test_compiled_estimator_equals_the_independent_reference(model, options):
     samples = simulated_leader(900, seed=4)
     # a standstill stretch and a gap in the samples are part of the sequence
     samples[300:360] = [(0.0, 0.0, 4.0, 0.0)] * 60
-    worst = 0.0
+    worst, previous = 0.0, None
     for k, x in enumerate(samples):
         if k == 600:
             ctrl.interrupt()
             ref.interrupt()
+            previous = None
         r = ctrl.step(leader_input(*x))
         assert r.ok, r.status
-        p = ref.update(x)
+        p = ref.update(x, previous)
+        previous = r.prediction
         got = dict(zip(DRIVER_PARAMS, ctrl.driver))
         worst = max(worst, max(abs(got[n] - p[n]) / max(abs(p[n]), 1e-9) for n in DRIVER_PARAMS))
-        fc = ctrl.estimator.state()["forecast"]
-        np.testing.assert_allclose(fc, ref.ring[-1], rtol=1e-9, atol=1e-12)
+        if ref.ring:
+            np.testing.assert_allclose(ctrl.estimator.state()["forecast"], ref.ring[-1], rtol=1e-9, atol=1e-12)
     assert worst <= 1e-9
     st = ctrl.estimator.state()
     assert (st["updates"], st["frozen"], st["scored"]) == (ref.updates, ref.frozen, ref.scored)
@@ -194,7 +196,7 @@ def test_frozen_at_standstill_and_constant_speed_then_fades_to_the_prior():
     for _ in range(10):
         ctrl.step(leader_input(20.0, 0.0, 40.0, 0.0))
     assert ctrl.estimator.state()["updates"] == state["updates"]
-    # an hour without information: back at the prior (mean dynamics; sigma0 from the standstill forecasts)
+    # an hour without information: back at the prior (forecasts from standstill are not scored either)
     for _ in range(36000):
         ctrl.step(leader_input(0.0, 0.0, 3.0, 0.0))
     faded = dict(zip(DRIVER_PARAMS, ctrl.driver))
@@ -230,7 +232,7 @@ def test_bad_options_are_refused():
     with pytest.raises(ConfigError):
         AdaptOptions(tau_r=(2.0, 1.0))
     with pytest.raises(ConfigError):
-        _adaptive(options=AdaptOptions(horizon_s=60.0))  # beyond the estimator's forecast ring
+        AdaptOptions(sigma0=(math.nan, 1.0))
 
 
 def test_non_finite_leader_sample_is_a_gap_not_a_lesson():
@@ -252,10 +254,28 @@ def test_on_a_recorded_driver_the_estimator_equals_the_reference():
     p = load_pairs([DATA / "ngsim_i80_precise_pairs.csv"], [50])[0]
     ctrl = _adaptive()
     ref = Estimator("ou_fvdm", _prior(ctrl))
+    previous = None
     for k in range(p.n):
         x = (p.v_follower[k], p.a_follower[k], p.gap[k], p.v_leader[k] - p.v_follower[k])
-        ctrl.step(leader_input(*x))
-        want = ref.update(x)
+        r = ctrl.step(leader_input(*x))
+        want = ref.update(x, previous)
+        previous = r.prediction
         got = dict(zip(DRIVER_PARAMS, ctrl.driver))
         for name in DRIVER_PARAMS:
             assert got[name] == pytest.approx(want[name], rel=1e-9), (k, name)
+
+
+@pytest.mark.parametrize("config", [CALIBRATED, SdhlConfig(), CALIBRATED.with_controller("baseline")],
+                         ids=["calibrated", "paper", "baseline"])
+def test_the_steps_leader_prediction_equals_the_tree_mixture_reference(config):
+    """INFO_PRED_*: the tree's leader 1 s ahead, computed in the step, against hil_sim.metrics.tree_prediction on
+    the tree the step returns."""
+    from hil_sim.metrics import tree_prediction
+
+    ctrl = controller(config)
+    for s in [*STATES[:120], leader_input(0.0, 0.0, 3.0, 0.0), leader_input(8.0, -4.0, 6.0, -3.0)]:
+        r = ctrl.step(s)
+        mv, sv, mg, sg, _ = tree_prediction(ctrl.tree(), 10, config.vehicle.dt, s.v_leader + s.leader_range_rate,
+                                            s.a_leader)
+        # (a point mass: both spreads are rounding noise, far below the scores' 0.01 floor)
+        np.testing.assert_allclose(r.prediction, (mv, sv, mg, sg), rtol=1e-9, atol=1e-7)

@@ -8,6 +8,7 @@ interrupted campaign. ``distributed`` is imported only with ``--scheduler``.
 from __future__ import annotations
 
 import argparse
+import math
 import json
 import os
 import signal
@@ -16,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
-from .common import add_build_dir, add_driver_params, add_json, config_from_args, print_json, writable_dir
+from .common import add_adapt, add_build_dir, add_driver_params, add_json, config_from_args, print_json, writable_dir
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -59,8 +60,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-generate", action="store_true", help="do not build missing solvers, fail instead")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--no-figures", action="store_true", help="write report.md without drawing the PNG figures")
+    p.add_argument("--splice", default=None, metavar="A:B,...",
+                   help="human: spliced records, the lead driver changing mid-run: pair A's driver for --splice-at "
+                        "seconds, then pair B's from the sample of matching speed (with --pairs: in addition)")
+    p.add_argument("--splice-at", type=float, default=150.0, metavar="S",
+                   help="human: seconds of the first driver in a spliced record (default 150)")
     add_build_dir(p)
     add_driver_params(p)
+    add_adapt(p, both=True)
     add_json(p)
     p.set_defaults(func=run)
 
@@ -88,6 +95,12 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ConfigError("--followers", f"must be in 1..8, got {args.followers}")
     if args.pairs is not None and args.grid != "human":
         raise ConfigError("--pairs", "only the human grid takes --pairs (the replay grid has fixed windows)")
+    if args.splice is not None and args.grid != "human":
+        raise ConfigError("--splice", "only the human grid takes --splice")
+    if args.adapt == "both" and args.grid != "human":
+        raise ConfigError("--adapt", "both: only on the human grid (the others' leader is the controller's own model)")
+    if not (math.isfinite(args.splice_at) and args.splice_at > 0):
+        raise ConfigError("--splice-at", f"must be > 0, got {args.splice_at}")
     if args.workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
     if args.duration is not None and not args.duration > DEFAULT_SETTLE + 1.0:
@@ -118,8 +131,15 @@ def _cells(args: argparse.Namespace) -> list[Any]:
 
         from hil_sim.profiles import DEFAULT_SETTLE
 
-        ids = None if args.pairs is None else parse_pair_ids(args.pairs)
-        windows = load_human_windows(_human_files(args.data), ids, args.window)
+        files = _human_files(args.data)
+        windows = []
+        if args.pairs is not None or args.splice is None:
+            windows = load_human_windows(files, None if args.pairs is None else parse_pair_ids(args.pairs),
+                                         args.window)
+        if args.splice is not None:
+            from hil_sim.replay import load_spliced_windows, parse_splices
+
+            windows += load_spliced_windows(files, parse_splices(args.splice), args.splice_at, args.window)
         if args.duration is not None:  # the cell's window is what is replayed
             windows = [w.truncated(args.duration - DEFAULT_SETTLE) for w in windows]
         return ev.human_cells(windows)
@@ -231,21 +251,78 @@ def _code_version() -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from hil_sim import evaluate as ev
-    from hil_sim.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
 
     _check_args(args)
     writable_dir(args.out)
-    profile = ev.load_profile(args.profile) if args.profile is not None else None
     config = config_from_args(args, controller="sdhl")
-    build_dir = _solver_dir(config, args.build_dir)
     cells = ev.select_cells(_cells(args), None if args.cells is None else
                             [c.strip() for c in args.cells.split(",") if c.strip()], args.grid)
+    if args.adapt != "both":
+        return _campaign(args, config, cells, args.out)
+    return _adapt_both(args, config, cells)
+
+
+def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
+    """``--adapt both``: the campaign without adaptation, then with it (the baseline's runs, which do not depend on
+    it, are reused), then the paired comparison: ``adaptation.json``, ``adaptation.md``, ``fig_adaptation.png``."""
+    import json
+    import shutil
+
+    from hil_sim import adaptation
+    from hil_sim import evaluate as ev
+
+    outs = {mode: args.out / f"adapt-{mode}" for mode in ("off", "on")}
+    code = _campaign(args, config.with_adapt(False), cells, outs["off"])
+    if code != 0:
+        return code
+    (outs["on"] / "runs").mkdir(parents=True, exist_ok=True)
+    for f in (outs["off"] / "runs").glob("*__baseline__*.json"):
+        if not (outs["on"] / "runs" / f.name).exists():
+            shutil.copy2(f, outs["on"] / "runs" / f.name)
+    code = _campaign(args, config.with_adapt(True), cells, outs["on"])
+    if code != 0:
+        return code
+    records = {}
+    for mode, out in outs.items():
+        records[mode] = {}
+        for cell in cells:
+            path = out / "runs" / f"{cell.id}__sdhl__s0000.json"
+            if path.exists():
+                records[mode][cell.id] = json.loads(path.read_text())
+    doc = adaptation.compare(cells, records["off"], records["on"])
+    ev.write_json_atomic(args.out / "adaptation.json", doc)
+    command = "sdhl " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("sdhl") else ""
+    (args.out / "adaptation.md").write_text(adaptation.report_markdown(doc, command))
+    fig = None if args.no_figures else adaptation.plot(doc, args.out / "fig_adaptation.png")
+    summary = {"out": str(args.out), "report": str(args.out / "adaptation.md"), "figure": str(fig) if fig else None,
+               "windows": doc.get("windows"), "prediction_after": doc.get("prediction_after", {}).get("all"),
+               "splice": {k: v for k, v in (doc.get("splice") or {}).items() if k in ("windows", "recovered_within_s")},
+               "moe_worse_beyond_ci": [m["key"] for m in doc.get("moe", []) if m["worse_beyond_ci"]],
+               "checks": doc.get("checks")}
+    if args.json:
+        print_json(summary)
+    else:
+        a = summary["prediction_after"] or {}
+        print(f"adaptation off vs on over {doc.get('windows')} windows, after {adaptation.AFTER_S:g} s: NLL "
+              f"{(a.get('off') or {}).get('nll')} -> {(a.get('on') or {}).get('nll')}, 90 % coverage "
+              f"{(a.get('off') or {}).get('coverage90')} -> {(a.get('on') or {}).get('coverage90')}; MOEs worse beyond "
+              f"their CI: {summary['moe_worse_beyond_ci'] or 'none'}; report: {summary['report']}")
+    return 0
+
+
+def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path) -> int:
+    from hil_sim import evaluate as ev
+    from hil_sim.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
+
+    writable_dir(out)
+    profile = ev.load_profile(args.profile) if args.profile is not None else None
+    build_dir = _solver_dir(config, args.build_dir)
     solvers = _ensure_solvers(config, build_dir, not args.no_generate)
     settings = ev.Settings(config=config, build_dir=str(build_dir.resolve()), duration=args.duration,
                            n_followers=args.followers, tree_cell=ev.tree_cell_id(cells),
                            solver_digests=ev.solver_digests(config, build_dir), safety=args.safety == "on")
     specs = ev.plan(cells, list(range(args.seeds)))
-    store = ev.RunStore(args.out)
+    store = ev.RunStore(out)
     pool = ev.DaskPool(args.scheduler, args.connect_timeout) if args.scheduler else ev.LocalPool(args.workers)
 
     def on_term(signum: int, frame: Any) -> None:
@@ -258,7 +335,7 @@ def run(args: argparse.Namespace) -> int:
         pool.close()
         signal.signal(signal.SIGTERM, previous)
 
-    invocations = _log_invocation(args.out, outcome)
+    invocations = _log_invocation(out, outcome)
     durations = sorted({settings.run_duration(c) for c in cells})
     campaign = {
         "grid": args.grid, "seeds": args.seeds, "settle": settings.settle, "n_followers": settings.n_followers,
@@ -272,25 +349,26 @@ def run(args: argparse.Namespace) -> int:
         "cells": [{"cell": c.id, **c.describe(), "note": c.note} for c in cells],
         "tree_cell": settings.tree_cell, "tree_time": settings.tree_time, "code": _code_version(),
         "invocations": invocations, "safety": "on and off per cell" if args.grid == "hard" else args.safety,
+        "adapt": "on" if config.adapt else "off",
     }
     compute = profile
     if compute is None and outcome.records and not outcome.interrupted and args.grid != "hard":
         compute = _compute_time(args, config, build_dir, outcome.records, specs)
     doc = ev.document(specs, outcome, campaign, compute)
-    ev.write_json_atomic(args.out / "metrics.json", doc)
+    ev.write_json_atomic(out / "metrics.json", doc)
     written: dict[str, Any] = {"report": None, "figures": []}
     if outcome.records and not outcome.interrupted:  # an interrupted campaign is left quickly: no figures
         details = ev.details(specs, outcome.records)
         if args.grid == "hard":
             from hil_sim.hard import write_hard_report
 
-            written = write_hard_report(doc, args.out)
+            written = write_hard_report(doc, out)
         else:
-            written = write_report(doc, details, args.out, notes=setup_notes(doc, details),
+            written = write_report(doc, details, out, notes=setup_notes(doc, details),
                                    figures=not args.no_figures)
 
     summary = {
-        "out": str(args.out), "metrics": str(args.out / "metrics.json"), **written,
+        "out": str(out), "metrics": str(out / "metrics.json"), **written,
         "runs_planned": len(specs), "runs_finished": len(outcome.records), "runs_executed_now": outcome.executed,
         "runs_reused": outcome.reused, "runs_failed": len(outcome.failed), "wall_s": outcome.wall_s,
         "runs_per_s": outcome.runs_per_s, "interrupted": outcome.interrupted,
