@@ -389,6 +389,9 @@ class NodeProcess:
             "steps": node.stats.steps,
             "mode": node.mode.name,
             "steps_per_mode": dict(self.mode_steps),
+            # the online estimate of the leader model (None: adaptation off)
+            "adaptation": None if getattr(node.controller, "estimator", None) is None
+            else node.controller.estimator.state(),
             "mode_changes": [{"t": (ch.at_ns - t0) / 1e9, "from": ch.old.name, "to": ch.new.name,
                               "faults": [f.name for f in Fault if f and f in ch.faults]} for ch in node.mode_changes],
             "deadline_misses": runner.timing.deadline_misses,

@@ -16,6 +16,7 @@ from sdhl_runtime.adapt import AdaptOptions
 from sdhl_runtime.config import SdhlConfig, load_driver_params
 from sdhl_runtime.errors import ConfigError
 from sdhl_runtime.solver import DRIVER_PARAMS, Controller, driver_vector
+from can_dbc import Mode
 from sdhl_runtime.state import ControllerInput
 
 from _adapt_reference import Estimator
@@ -279,3 +280,44 @@ def test_the_steps_leader_prediction_equals_the_tree_mixture_reference(config):
                                             s.a_leader)
         # (a point mass: both spreads are rounding noise, far below the scores' 0.01 floor)
         np.testing.assert_allclose(r.prediction, (mv, sv, mg, sg), rtol=1e-9, atol=1e-7)
+
+
+def test_the_node_breaks_the_sample_sequence_over_a_gap_and_resets_for_a_new_leader():
+    """A period without a step is a gap for the estimator (no transition is paired across it); a leader silent
+    for node.ADAPT_RESET_S is taken to be a new one and the estimate starts from the prior again."""
+    from sdhl_runtime import ControllerNode
+    from sdhl_runtime.node import ADAPT_RESET_S
+
+    from test_node import PERIOD, Platoon, feed
+
+    config = SdhlConfig().with_adapt(True)
+    node = ControllerNode(follower_index=1, controller=Controller(config, build_dir=ensure(SdhlConfig())))
+    est = node.controller.estimator
+
+    def transitions() -> int:
+        st = est.state()
+        return st["updates"] + st["frozen"]
+
+    p = Platoon(1)
+    n = 0
+    for n in range(30):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    assert transitions() == 29  # 30 samples, 29 transitions
+    silent = round(ADAPT_RESET_S * 1e9 / PERIOD)
+    for n in range(30, 30 + silent // 2):  # the leader falls silent for half the reset time: ACC, no steps
+        feed(node, p.ego(), n * PERIOD)
+        node.tick(n * PERIOD)
+    assert node.mode == Mode.ACC
+    before = transitions()  # (29 plus the steps on the last frames while they were still fresh)
+    for n in range(30 + silent // 2, 33 + silent // 2):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    assert node.mode == Mode.SDHL
+    # back after the gap: the first sample starts a new sequence (3 samples give 2 transitions, not 3)
+    assert transitions() == before + 2
+    start = n + 1
+    for n in range(start, start + silent + 2):  # now silent for longer than the reset time
+        feed(node, p.ego(), n * PERIOD)
+        node.tick(n * PERIOD)
+    assert transitions() == 0 and node.controller.driver == node.controller.default_driver

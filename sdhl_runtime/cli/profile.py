@@ -162,6 +162,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                    help="simulated seconds of each recorded scenario (default 30, of which 5 s settle)")
     p.add_argument("--stream-nodes", type=_node_count, default=50,
                    help="tree size of the controller that drives the recorded closed loop (default 50)")
+    p.add_argument("--adapt-cost", action="store_true",
+                   help="also time the online estimator of the leader model (at --stream-nodes)")
     p.add_argument("--plot", type=Path, default=None, help="write a PNG of time against tree size (cf. Fig. 14)")
     p.add_argument("--force", action="store_true", help="regenerate the solvers even when the spec hash matches")
     add_build_dir(p)
@@ -219,6 +221,46 @@ def time_steps(ctrl: Controller, states: Sequence[ControllerInput], repeat: int,
             out.failed += not r.ok
         if progress is not None:
             progress.update(len(states))
+    return out
+
+
+def _pct(values: Sequence[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(int(round(q / 100.0 * (len(s) - 1))), len(s) - 1)]
+
+
+def adaptation_cost(cfg: SdhlConfig, build_dir: Path, states: Sequence[ControllerInput], repeat: int) -> dict[str, Any]:
+    """The online estimator's cost in the runtime (issue 16: at most 5 us per step): on the same states, in
+    interleaved passes, the estimator's C call alone (timed from Python, ctypes included) and the whole step
+    with adaptation off and on; medians, p99 and the ratio of the step's medians."""
+    off = Controller(cfg.with_adapt(False), build_dir)
+    on = Controller(cfg.with_adapt(True), build_dir)
+    assert on.estimator is not None
+    est, clock = on.estimator, time.perf_counter_ns
+    for s in states[:200]:
+        off.step(s)
+        on.step(s)
+    t_est: list[float] = []
+    t_off: list[float] = []
+    t_on: list[float] = []
+    gc.collect()
+    for _ in range(repeat):
+        for s in states:
+            t0 = clock()
+            off.step(s)
+            t1 = clock()
+            on.step(s)
+            t2 = clock()
+            est.update()  # (one more sample of the same state: only its time is kept)
+            t3 = clock()
+            t_off.append((t1 - t0) / 1e3)
+            t_on.append((t2 - t1) / 1e3)
+            t_est.append((t3 - t2) / 1e3)
+    out = {"samples": len(t_est), "nodes": cfg.n_nodes}
+    for name, xs in (("estimator_call_us", t_est), ("step_off_us", t_off), ("step_on_us", t_on)):
+        out[name] = {"median": _pct(xs, 50), "p99": _pct(xs, 99)}
+    out["step_on_over_off"] = out["step_on_us"]["median"] / out["step_off_us"]["median"]
+    out["estimator_state"] = est.state()
     return out
 
 
@@ -601,6 +643,8 @@ def run(args: argparse.Namespace) -> int:
         "machine": _machine(manifest.get("cflags")),
         "generator_version": manifest.get("generator_version"),
     }
+    if args.adapt_cost:
+        report["adaptation"] = adaptation_cost(stream_cfg, args.build_dir, states, args.repeat)
     if args.plot is not None:
         plot(report, args.plot)
         report["plot"] = str(args.plot)
@@ -609,6 +653,12 @@ def run(args: argparse.Namespace) -> int:
     else:
         print_table(report)
         print_compiled_peers(report["compiled_peers"])
+        if "adaptation" in report:
+            a = report["adaptation"]
+            print(f"online adaptation at {a['nodes']} nodes, {a['samples']} samples: estimator call median "
+                  f"{a['estimator_call_us']['median']:.2f} us (p99 {a['estimator_call_us']['p99']:.2f}); step off "
+                  f"{a['step_off_us']['median']:.1f} us, on {a['step_on_us']['median']:.1f} us "
+                  f"(ratio {a['step_on_over_off']:.3f})")
         if args.plot is not None:
             print(f"plot: {args.plot}")
     failed = sum(r["failed_steps"] for r in results)
