@@ -321,3 +321,93 @@ def test_the_node_breaks_the_sample_sequence_over_a_gap_and_resets_for_a_new_lea
         feed(node, p.ego(), n * PERIOD)
         node.tick(n * PERIOD)
     assert transitions() == 0 and node.controller.driver == node.controller.default_driver
+
+
+# -- spliced records and the on/off comparison ------------------------------------------------------------------
+
+NGSIM = DATA / "ngsim_i80_precise_pairs.csv"
+
+
+@pytest.mark.skipif(not NGSIM.exists(), reason="needs ../shared/data")
+def test_a_spliced_record_joins_two_drivers_smoothly_and_consistently():
+    from hil_sim.calib_data import load_pairs
+    from hil_sim.replay import splice_windows
+
+    a, b = load_pairs([NGSIM], [60, 95])
+    w = splice_windows(a, b, at=40.0, total=120.0)
+    assert w.splice == (95, 40.0) and w.source == "spliced"
+    na = round(40.0 / w.dt)
+    v, vf, g, acc = (np.asarray(x) for x in (w.v_lead, w.v_front, w.gap, w.a_lead))
+    # the first driver exactly, up to the change
+    np.testing.assert_array_equal(v[:na + 1], a.v_follower[:na + 1])
+    np.testing.assert_array_equal(g[:na + 1], a.gap[:na + 1])
+    # no jump at the joint bigger than the records' own steps, and the gap integrates the speed difference
+    # after it as well as the records do before it
+    own = float(np.max(np.abs(np.diff(a.v_follower))))
+    assert abs(v[na + 1] - v[na]) <= max(own, 0.2)
+    def residual(lo: int, hi: int) -> float:
+        return float(np.max(np.abs(np.diff(g[lo:hi]) - 0.5 * w.dt * ((vf - v)[lo:hi - 1] + (vf - v)[lo + 1:hi]))))
+    assert residual(na + 1, len(g)) <= residual(0, na + 1) + 0.02
+    # the broadcast acceleration carries the blend: it agrees with the speed's derivative as well as before
+    grad = np.gradient(v, w.dt)
+    before = float(np.max(np.abs(acc[2:na - 1] - grad[2:na - 1])))
+    after = float(np.max(np.abs(acc[na + 2:-2] - grad[na + 2:-2])))
+    assert after <= before + 0.05
+    assert len(v) <= round(120.0 / w.dt) + 1
+
+
+@pytest.mark.skipif(not NGSIM.exists(), reason="needs ../shared/data")
+def test_evaluate_adapt_both_compares_on_and_off_on_real_and_spliced_records(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    sdhl = str(Path(sys.executable).with_name("sdhl"))
+    out = tmp_path / "ev"
+    proc = subprocess.run([sdhl, "evaluate", "--grid", "human", "--data", str(NGSIM), "--pairs", "95",
+                           "--splice", "60:95", "--splice-at", "40", "--duration", "90", "--driver-params",
+                           "calibrated", "--adapt", "both", "--tree-sizes", "50", "--no-progress", "--out", str(out),
+                           "--json"], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1],
+                          timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout)
+    doc = json.loads((out / "adaptation.json").read_text())
+    assert summary["windows"] == doc["windows"] == 2
+    assert doc["splice"]["windows"] == 1 and doc["splice"]["cells"] == ["human_p60x95_t0"]
+    # the baseline ran once: the adaptive campaign reused its records
+    on_metrics = json.loads((out / "adapt-on" / "metrics.json").read_text())
+    assert on_metrics["campaign"]["adapt"] == "on"
+    assert (out / "adapt-on" / "runs" / "human_p95_t0__baseline__s0000.json").exists()
+    rec_off = json.loads((out / "adapt-off" / "runs" / "human_p95_t0__sdhl__s0000.json").read_text())
+    rec_on = json.loads((out / "adapt-on" / "runs" / "human_p95_t0__sdhl__s0000.json").read_text())
+    assert rec_off["fingerprint"] != rec_on["fingerprint"]
+    assert rec_off["metrics"]["adaptation"] == [None, None]
+    assert rec_on["metrics"]["adaptation"][0]["scored"] > 100
+    # the estimated sigma0 is the one the run's trees were grown with, second by second
+    series = rec_on["metrics"]["prediction"]["adaptation_series"]
+    assert len(series["t"]) > 30 and len(set(series["sigma0"])) > 10
+    # the bins add up to the run's scored steps, and the report says the same numbers
+    ot = rec_on["metrics"]["prediction"]["over_time"]
+    assert sum(ot["v_leader"]["n"]) == rec_on["metrics"]["prediction"]["scored_steps"]
+    md = (out / "adaptation.md").read_text()
+    assert f"{doc['prediction_after']['all']['on']['nll']:.3f}" in md
+    assert (out / "fig_adaptation.png").stat().st_size > 10_000
+
+
+@pytest.mark.parametrize("args, field", [
+    (["--grid", "human", "--splice", "2-3"], "--splice"),
+    (["--grid", "human", "--splice", "3:3"], "--splice"),
+    (["--grid", "paper", "--adapt", "both"], "--adapt"),
+    (["--grid", "paper", "--splice", "2:3"], "--splice"),
+    (["--grid", "human", "--splice", "2:3", "--splice-at", "nan"], "--splice-at"),
+])
+def test_bad_adaptation_arguments_are_one_line_errors(args, field, tmp_path):
+    import subprocess
+    import sys
+
+    sdhl = str(Path(sys.executable).with_name("sdhl"))
+    proc = subprocess.run([sdhl, "evaluate", *args, "--out", str(tmp_path / "o")], capture_output=True, text=True,
+                          cwd=Path(__file__).resolve().parents[1], timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and field in lines[0] and "Traceback" not in proc.stderr
