@@ -885,6 +885,28 @@ class FaultyController:
     def discretise(self, mean: float, std: float) -> tuple[list[float], list[float]]:
         return self.inner.discretise(mean, std)
 
+    # the leader model at run time and its online estimator
+    @property
+    def estimator(self) -> Any:
+        return self.inner.estimator
+
+    @property
+    def default_driver(self) -> tuple[float, ...]:
+        return self.inner.default_driver
+
+    @property
+    def driver(self) -> tuple[float, ...]:
+        return self.inner.driver
+
+    def set_driver(self, values: Any = None) -> None:
+        self.inner.set_driver(values)
+
+    def interrupt(self) -> None:
+        self.inner.interrupt()
+
+    def reset_adaptation(self) -> None:
+        self.inner.reset_adaptation()
+
 
 class FaultyBus(can.BusABC):
     """A bus that applies the injector's frame faults to every frame sent on it, at the injector's current time

@@ -343,11 +343,13 @@ def test_a_spliced_record_joins_two_drivers_smoothly_and_consistently():
     np.testing.assert_array_equal(g[:na + 1], a.gap[:na + 1])
     # no jump at the joint bigger than the records' own steps, and the gap integrates the speed difference
     # after it as well as the records do before it
-    own = float(np.max(np.abs(np.diff(a.v_follower))))
-    assert abs(v[na + 1] - v[na]) <= max(own, 0.2)
-    def residual(lo: int, hi: int) -> float:
-        return float(np.max(np.abs(np.diff(g[lo:hi]) - 0.5 * w.dt * ((vf - v)[lo:hi - 1] + (vf - v)[lo + 1:hi]))))
-    assert residual(na + 1, len(g)) <= residual(0, na + 1) + 0.02
+    step = float(np.max(np.abs(np.diff(a.v_follower))))
+    assert abs(v[na + 1] - v[na]) <= max(step, 0.2)
+    def residual(g, v, vf) -> float:  # how far the gap's steps are from the trapezoid of the speed difference
+        d = np.asarray(vf) - np.asarray(v)
+        return float(np.max(np.abs(np.diff(g) - 0.5 * w.dt * (d[:-1] + d[1:]))))
+    own = max(residual(a.gap, a.v_follower, a.v_leader), residual(b.gap, b.v_follower, b.v_leader))
+    assert residual(g[na:], v[na:], vf[na:]) <= own + 0.01
     # the broadcast acceleration carries the blend: it agrees with the speed's derivative as well as before
     grad = np.gradient(v, w.dt)
     before = float(np.max(np.abs(acc[2:na - 1] - grad[2:na - 1])))

@@ -272,14 +272,14 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
     from hil_sim import evaluate as ev
 
     outs = {mode: args.out / f"adapt-{mode}" for mode in ("off", "on")}
-    code = _campaign(args, config.with_adapt(False), cells, outs["off"])
+    code = _campaign(args, config.with_adapt(False), cells, outs["off"], emit=not args.json)
     if code != 0:
         return code
     (outs["on"] / "runs").mkdir(parents=True, exist_ok=True)
     for f in (outs["off"] / "runs").glob("*__baseline__*.json"):
         if not (outs["on"] / "runs" / f.name).exists():
             shutil.copy2(f, outs["on"] / "runs" / f.name)
-    code = _campaign(args, config.with_adapt(True), cells, outs["on"])
+    code = _campaign(args, config.with_adapt(True), cells, outs["on"], emit=not args.json)
     if code != 0:
         return code
     records = {}
@@ -310,7 +310,8 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
     return 0
 
 
-def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path) -> int:
+def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path, emit: bool = True) -> int:
+    """One campaign into ``out``; ``emit``: print its summary (--adapt both prints one of its own instead)."""
     from hil_sim import evaluate as ev
     from hil_sim.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
 
@@ -381,7 +382,9 @@ def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path
         from hil_sim.hard import summary as hard_summary
 
         summary["hard"] = hard_summary(doc)
-    if args.json:
+    if not emit:
+        pass
+    elif args.json:
         print_json(summary)
     else:
         rate = f", {outcome.runs_per_s:.2f} runs/s" if outcome.runs_per_s else ""
