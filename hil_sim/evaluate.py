@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from can_dbc import Mode
+from sdhl_runtime.adapt import AdaptOptions
 from sdhl_runtime.config import SdhlConfig, spec_hash
 from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import ControllerInput
@@ -201,7 +202,9 @@ class Settings:
             "n_followers": self.n_followers,
             "spec_hash": spec_hash(config),
             "solver_sha256": self.solver_digest(spec.controller),
-            **({"adapt": True} if config.adapt and spec.controller == "sdhl" else {}),  # off: earlier ones hold
+            # off: earlier fingerprints hold
+            **({"adapt": True, "adapt_options": plain(asdict(config.adapt_options or AdaptOptions()))}
+               if config.adapt and spec.controller == "sdhl" else {}),
             "detail": spec.detail,
             "tree_time": self.tree_time if self._records_tree(spec) else None,
             **({} if self.safety else {"safety": False}),  # the default leaves earlier fingerprints valid

@@ -197,10 +197,11 @@ def splice_windows(first: Pair, second: Pair, at: float, total: float) -> HumanW
     head = slice(0, na + 1)
 
     def cat(x: np.ndarray, y: np.ndarray) -> tuple[float, ...]:
-        return tuple(float(u) for u in np.concatenate((x[head], np.maximum(y, 0.0))))
+        return tuple(float(u) for u in np.concatenate((x[head], y)))
 
     return HumanWindow(pair=first.pair_id, start=0.0, dt=dt, source="spliced",
-                       v_front=cat(first.v_leader, v_front), v_lead=cat(first.v_follower, v_lead),
+                       v_front=cat(first.v_leader, np.maximum(v_front, 0.0)),
+                       v_lead=cat(first.v_follower, np.maximum(v_lead, 0.0)),
                        a_lead=cat(first.a_follower, a_lead), gap=cat(first.gap, gap),
                        splice=(second.pair_id, round(na * dt, 6)))
 

@@ -38,7 +38,9 @@ class AdaptOptions:
     v_min: float = 1.0  # m/s, below it the leader is at standstill: no information on the dynamics
     excitation: float = 0.05  # m/s^2; a sample with |a| and |a_next| below it and |range rate| below 4x is unused
     z2_cap: float = 25.0  # cap on a squared standardised error (5 sigma): one glitch moves sigma0 by little
-    adapt_mean: bool = True  # False: only sigma0 is adapted
+    # the mean dynamics too (v0, beta, lambda, tau_r); off by default: on the human grid it did not lower the NLL
+    # further and moved the closed loop a little (docs/adaptation.md)
+    adapt_mean: bool = False
     v0: tuple[float, float] = (5.0, 50.0)  # m/s
     beta: tuple[float, float] = (1e-3, 3.0)  # 1/s
     lam: tuple[float, float] = (0.0, 2.0)  # 1/s
@@ -53,6 +55,28 @@ class AdaptOptions:
             lo, hi = (finite_number(f"adapt.{name}", x) for x in getattr(self, name))
             if not 0.0 <= lo <= hi or (lo == 0.0 and name not in ("lam", "sigma0")):
                 raise ConfigError(f"adapt.{name}", f"bounds must satisfy 0 < lo <= hi, got {(lo, hi)}")
+
+    @classmethod
+    def from_mapping(cls, data: Any, where: str = "adapt") -> "AdaptOptions":
+        """The options of a params file's ``adapt`` object (its ``mode`` key aside); unknown keys are an error."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(set(data) - set(names) - {"mode"})
+        if unknown:
+            raise ConfigError(f"{where}.{unknown[0]}", f"unknown field; valid fields: mode, {', '.join(names)}")
+        kwargs: dict[str, Any] = {}
+        for name in names:
+            if name not in data:
+                continue
+            value = data[name]
+            if name == "adapt_mean":
+                if not isinstance(value, bool):
+                    raise ConfigError(f"{where}.{name}", f"must be true or false, got {value!r}")
+            elif name in ("v0", "beta", "lam", "tau_r", "sigma0"):
+                if not (isinstance(value, (list, tuple)) and len(value) == 2):
+                    raise ConfigError(f"{where}.{name}", f"must be [lo, hi], got {value!r}")
+                value = tuple(value)
+            kwargs[name] = value
+        return cls(**kwargs)
 
     def vector(self) -> list[float]:
         head = [self.memory_s, self.fade_s, self.prior_samples, self.v_min, self.excitation, self.z2_cap,

@@ -244,6 +244,7 @@ class SdhlConfig:
     # online adaptation of the leader model (sdhl_runtime.adapt): a run-time choice, not a property of the
     # generated library, so it is outside the spec hash (to_dict leaves it out)
     adapt: bool = False
+    adapt_options: Any = None  # sdhl_runtime.adapt.AdaptOptions; None: its defaults
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -280,7 +281,7 @@ class SdhlConfig:
     def to_dict(self) -> dict[str, Any]:
         """What the generated library depends on (the spec hash's payload): everything but ``adapt``."""
         out = dataclasses.asdict(self)
-        del out["adapt"]
+        del out["adapt"], out["adapt_options"]
         return out
 
     def params_json(self) -> dict[str, Any]:
@@ -376,12 +377,20 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
     if "limits" in data:
         config = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=data["limits"]))
     if "adapt" in data:
-        config = dataclasses.replace(config, adapt=parse_adapt(data["adapt"], "adapt"))
+        value = data["adapt"]
+        if isinstance(value, Mapping):  # {"mode": "on", <AdaptOptions fields>}
+            from .adapt import AdaptOptions
+
+            config = dataclasses.replace(config, adapt=parse_adapt(value.get("mode", "on"), "adapt.mode"),
+                                         adapt_options=AdaptOptions.from_mapping(value))
+        else:
+            config = dataclasses.replace(config, adapt=parse_adapt(value, "adapt"))
     return config
 
 
 def parse_adapt(value: Any, field_name: str = "--adapt") -> bool:
-    """``"on"`` / ``"off"`` (or a JSON bool) as the ``adapt`` switch."""
+    """``"on"`` / ``"off"`` (or a JSON bool) as the ``adapt`` switch (a params file may give an object:
+    ``{"mode": "on", "memory_s": 30, "adapt_mean": true, ...}``, the fields of ``AdaptOptions``)."""
     if isinstance(value, bool):
         return value
     if value in ("on", "off"):

@@ -197,7 +197,8 @@ class Controller:
         # the online estimator of the leader model (config.adapt; the baseline has no leader model to adapt)
         self.estimator: OnlineEstimator | None = None
         if self.config.adapt and self.config.controller == "sdhl":
-            self.estimator = OnlineEstimator(lib, prefix, self._in, self._info, adapt_options)
+            self.estimator = OnlineEstimator(lib, prefix, self._in, self._info,
+                                             adapt_options or self.config.adapt_options)
         self._info_valid = False  # the info buffer holds a step on the sample before this one
 
     # -- the hot path ---------------------------------------------------------------------------------------

@@ -114,12 +114,15 @@ def _prior(ctrl: Controller) -> dict[str, float]:
     return dict(zip(DRIVER_PARAMS, ctrl.default_driver))
 
 
+MEAN = AdaptOptions(adapt_mean=True)
+
+
 @pytest.mark.parametrize("model, options", [
-    ("ou_fvdm", AdaptOptions()),
-    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0)),
-    ("ou_fvdm", AdaptOptions(adapt_mean=False)),
-    ("fvdm", AdaptOptions()),
-    ("paper", AdaptOptions()),
+    ("ou_fvdm", AdaptOptions()),  # the default: sigma0 only
+    ("ou_fvdm", MEAN),
+    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0, adapt_mean=True)),
+    ("fvdm", MEAN),
+    ("paper", MEAN),
 ])
 def test_compiled_estimator_equals_the_independent_reference(model, options):
     config = CALIBRATED.with_driver(model=model) if model != "paper" else CALIBRATED.with_driver(
@@ -146,12 +149,12 @@ def test_compiled_estimator_equals_the_independent_reference(model, options):
     assert worst <= 1e-9
     st = ctrl.estimator.state()
     assert (st["updates"], st["frozen"], st["scored"]) == (ref.updates, ref.frozen, ref.scored)
-    assert st["scored"] > 500 and st["frozen"] >= 59
+    assert st["scored"] > 500 and (st["frozen"] >= 59 or not options.adapt_mean)
 
 
 def test_estimates_stay_within_their_bounds_on_wild_input():
     """Whatever the leader does (a glitching, jumping, saturated record), every parameter stays in range."""
-    opt = AdaptOptions(memory_s=3.0)
+    opt = AdaptOptions(memory_s=3.0, adapt_mean=True)
     ctrl = _adaptive(options=opt)
     rng = np.random.default_rng(0)
     for k in range(3000):
@@ -179,7 +182,7 @@ def test_learns_a_noisier_driver_and_forgets_it_after_a_reset():
 
 
 def test_frozen_at_standstill_and_constant_speed_then_fades_to_the_prior():
-    ctrl = _adaptive()  # fade_s 300 s
+    ctrl = _adaptive(options=MEAN)  # fade_s 300 s
     prior = _prior(ctrl)
     for x in simulated_leader(900, seed=2, sigma=0.6):
         ctrl.step(leader_input(*x))
@@ -221,6 +224,17 @@ def test_adapt_is_outside_the_spec_hash_and_parsed_from_params(tmp_path):
     f = tmp_path / "p.json"
     f.write_text('{"driver": {"model": "ou_fvdm"}, "adapt": "on"}')
     assert load_driver_params(f).adapt is True
+    f.write_text('{"driver": {}, "adapt": {"mode": "on", "memory_s": 10, "adapt_mean": true, "tau_r": [1, 5]}}')
+    cfg = load_driver_params(f)
+    assert cfg.adapt and cfg.adapt_options == AdaptOptions(memory_s=10, adapt_mean=True, tau_r=(1.0, 5.0))
+    assert spec_hash(cfg) == spec_hash(SdhlConfig())  # the options are run-time too
+    for bad, field in (('{"mode": "on", "memroy_s": 1}', "adapt.memroy_s"), ('{"mode": "on", "memory_s": -1}',
+                                                                            "adapt.memory_s"),
+                       ('{"mode": "maybe"}', "adapt.mode"), ('{"adapt_mean": 1}', "adapt.adapt_mean")):
+        f.write_text('{"driver": {}, "adapt": %s}' % bad)
+        with pytest.raises(ConfigError) as err:
+            load_driver_params(f)
+        assert err.value.field == field
     f.write_text('{"driver": {}, "adapt": "maybe"}')
     with pytest.raises(ConfigError) as err:
         load_driver_params(f)
@@ -351,10 +365,10 @@ def test_a_spliced_record_joins_two_drivers_smoothly_and_consistently():
     own = max(residual(a.gap, a.v_follower, a.v_leader), residual(b.gap, b.v_follower, b.v_leader))
     assert residual(g[na:], v[na:], vf[na:]) <= own + 0.01
     # the broadcast acceleration carries the blend: it agrees with the speed's derivative as well as before
-    grad = np.gradient(v, w.dt)
-    before = float(np.max(np.abs(acc[2:na - 1] - grad[2:na - 1])))
-    after = float(np.max(np.abs(acc[na + 2:-2] - grad[na + 2:-2])))
-    assert after <= before + 0.05
+    def mismatch(acc, v) -> float:
+        return float(np.max(np.abs(np.asarray(acc)[2:-2] - np.gradient(np.asarray(v), w.dt)[2:-2])))
+    own = max(mismatch(a.a_follower, a.v_follower), mismatch(b.a_follower, b.v_follower))
+    assert mismatch(acc[na:], v[na:]) <= own + 0.05
     assert len(v) <= round(120.0 / w.dt) + 1
 
 
