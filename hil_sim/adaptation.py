@@ -89,7 +89,7 @@ def _window_nll_after(record: dict[str, Any], after_bins: int) -> float | None:
 def compare(cells: Sequence[Any], off: dict[str, dict[str, Any]], on: dict[str, dict[str, Any]],
             baseline: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """The comparison of the SDHL records ``off`` and ``on`` (each cell id -> its run record), cell by cell."""
-    from .evaluate import scalars
+    from .evaluate import NEGLIGIBLE_PCT, scalars
 
     pairs = [(c, off[c.id], on[c.id]) for c in cells if c.id in off and c.id in on]
     if not pairs:
@@ -148,7 +148,9 @@ def compare(cells: Sequence[Any], off: dict[str, dict[str, Any]], on: dict[str, 
         lo, hi = d["rel_ci95_pct"] if d["rel_ci95_pct"] else (None, None)
         worse = None
         if lo is not None and hi is not None:
-            worse = lo > 0 if better == "lower" else hi < 0
+            # worse: the whole interval on the bad side of 0 and not inside the negligible band (the paper grid's
+            # convention, evaluate.NEGLIGIBLE_PCT)
+            worse = (lo > 0 if better == "lower" else hi < 0) and not (-NEGLIGIBLE_PCT <= lo and hi <= NEGLIGIBLE_PCT)
         moe.append({"key": key, "label": label, "better": better, "mean_off": float(np.nanmean(
             [v for v in a if v is not None])) if any(v is not None for v in a) else None,
             "mean_on": float(np.nanmean([v for v in b if v is not None])) if any(v is not None for v in b) else None,
@@ -211,7 +213,8 @@ def report_markdown(doc: dict[str, Any], command: str = "") -> str:
                   "its 90 % coverage in {}–{}).".format(RECOVERY_S, "yes" if sp["recovered_within_s"] else "no",
                                                       *COVERAGE90_BAND), ""]
     lines += ["**Closed loop**, adaptation on against off, paired over windows (relative change of the mean, 95 % "
-              "paired bootstrap interval):", "", "| MOE | off | on | change | 95 % CI | worse beyond its CI |",
+              "paired bootstrap interval; worse: the whole interval on the bad side and not inside ±0.5 %, the paper "
+              "grid's negligible band):", "", "| MOE | off | on | change | 95 % CI | worse beyond its CI |",
               "|---|---:|---:|---:|---|---|"]
     for m in doc["moe"]:
         ci = m["rel_ci95_pct"]

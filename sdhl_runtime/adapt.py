@@ -38,9 +38,9 @@ class AdaptOptions:
     v_min: float = 1.0  # m/s, below it the leader is at standstill: no information on the dynamics
     excitation: float = 0.05  # m/s^2; a sample with |a| and |a_next| below it and |range rate| below 4x is unused
     z2_cap: float = 25.0  # cap on a squared standardised error (5 sigma): one glitch moves sigma0 by little
-    # the mean dynamics too (v0, beta, lambda, tau_r); off by default: on the human grid it did not lower the NLL
-    # further and moved the closed loop a little (docs/adaptation.md)
-    adapt_mean: bool = False
+    # the mean dynamics too (v0, beta, lambda, tau_r); False: sigma0 alone (on the human grid: a little less NLL
+    # gain, the closed loop as close to "off"; docs/adaptation.md has both)
+    adapt_mean: bool = True
     v0: tuple[float, float] = (5.0, 50.0)  # m/s
     beta: tuple[float, float] = (1e-3, 3.0)  # 1/s
     lam: tuple[float, float] = (0.0, 2.0)  # 1/s

@@ -57,3 +57,9 @@ class ScriptedController:
 
     def tree(self) -> dict[str, list[float]]:
         return self.inner.tree()
+
+    def interrupt(self) -> None:
+        self.inner.interrupt()
+
+    def reset_adaptation(self) -> None:
+        self.inner.reset_adaptation()

@@ -118,8 +118,8 @@ MEAN = AdaptOptions(adapt_mean=True)
 
 
 @pytest.mark.parametrize("model, options", [
-    ("ou_fvdm", AdaptOptions()),  # the default: sigma0 only
-    ("ou_fvdm", MEAN),
+    ("ou_fvdm", AdaptOptions()),  # the default: the mean dynamics and sigma0
+    ("ou_fvdm", AdaptOptions(adapt_mean=False)),  # sigma0 alone
     ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0, adapt_mean=True)),
     ("fvdm", MEAN),
     ("paper", MEAN),
