@@ -36,7 +36,7 @@ def abi_header(prefix: str) -> str:
     guard = f"{prefix.upper()}_ABI_H"
     lines = [f"/* The call interface of solver {prefix}, generated from sdhl_runtime.solver and sdhl_runtime.adapt "
              "(codegen/abi.py) -- do not edit. */", f"#ifndef {guard}", f"#define {guard}"]
-    for group, entries in layout().items():
+    for entries in layout().values():
         body = ", ".join(f"{n} = {v}" for n, v in entries)
         lines.append(f"enum {{ {body} }};")
     lines += ["#endif", ""]

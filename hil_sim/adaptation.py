@@ -192,7 +192,8 @@ def report_markdown(doc: dict[str, Any], command: str = "") -> str:
     lines += [f"{doc['windows']} windows; SDHL with the offline leader model (off) and with the online estimator "
               f"(on), the same records, paired. Leader prediction 1 s ahead as follower 1's tree represents it, "
               f"after the first {doc['after_s']:g} s of each window, step-weighted:", "",
-              "| data | windows | NLL off | NLL on | 50 % cov. off | on | 90 % cov. off | on |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+              "| data | windows | NLL off | NLL on | 50 % cov. off | on | 90 % cov. off | on |",
+              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for name, g in doc["prediction_after"].items():
         o, n = g["off"], g["on"]
         lines.append(f"| {name} | {g['windows']} | {_f(o['nll'])} | {_f(n['nll'])} | {_f(o['coverage50'])} | "

@@ -261,11 +261,13 @@ class Controller:
         if isinstance(values, Mapping):
             unknown = sorted(set(values) - set(DRIVER_PARAMS))
             if unknown:
-                raise ConfigError(f"driver.{unknown[0]}", f"not a run-time parameter; valid: {', '.join(DRIVER_PARAMS)}")
+                raise ConfigError(f"driver.{unknown[0]}",
+                                  f"not a run-time parameter; valid: {', '.join(DRIVER_PARAMS)}")
             values = tuple(values.get(k, d) for k, d in zip(DRIVER_PARAMS, self.default_driver))
         values = tuple(values)
         if len(values) != len(DRIVER_PARAMS):
-            raise ConfigError("driver", f"needs {len(DRIVER_PARAMS)} values ({', '.join(DRIVER_PARAMS)}), got {len(values)}")
+            raise ConfigError("driver", f"needs {len(DRIVER_PARAMS)} values ({', '.join(DRIVER_PARAMS)}), "
+                                        f"got {len(values)}")
         checked = []
         for name, value in zip(DRIVER_PARAMS, values):
             check = non_negative_number if name in ("sigma0", "lam") else (

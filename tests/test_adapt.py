@@ -4,7 +4,6 @@ reset and bad input, and the ``adapt`` switch end to end."""
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from pathlib import Path
 
@@ -157,7 +156,7 @@ def test_estimates_stay_within_their_bounds_on_wild_input():
     opt = AdaptOptions(memory_s=3.0, adapt_mean=True)
     ctrl = _adaptive(options=opt)
     rng = np.random.default_rng(0)
-    for k in range(3000):
+    for _ in range(3000):
         x = (float(rng.uniform(0, 40)), float(rng.uniform(-9, 5)), float(rng.uniform(0.5, 200)),
              float(rng.uniform(-10, 10)))
         r = ctrl.step(leader_input(*x))
