@@ -97,6 +97,10 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ConfigError("--pairs", "only the human grid takes --pairs (the replay grid has fixed windows)")
     if args.splice is not None and args.grid != "human":
         raise ConfigError("--splice", "only the human grid takes --splice")
+    if args.splice is not None:  # its syntax before any data is read
+        from hil_sim.replay import parse_splices
+
+        parse_splices(args.splice)
     if args.adapt == "both" and args.grid != "human":
         raise ConfigError("--adapt", "both: only on the human grid (the others' leader is the controller's own model)")
     if not (math.isfinite(args.splice_at) and args.splice_at > 0):
