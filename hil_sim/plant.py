@@ -7,7 +7,8 @@ clock) the plant
 2. broadcasts what the vehicles measure at ``t(n)``: the leader's state, radar and position, and for every
    follower its ego sensors, range rate, V2V state and position (the same frames as ``sdhl sil``: they are built
    by :meth:`hil_sim.sil.SilRun.vehicle_frames`);
-3. until ``T(n + 1)``, takes the frames the controllers send: each ``AccelCommand_k`` is bounds-checked, and
+3. until ``T(n + 1)``, takes the frames the controllers send: each ``AccelCommand_k`` is bounds-checked (the
+   actuator's envelope [a_emergency, a_max]; below a_min counts as ``commands_below_comfort``), and
    the first one of the period gives follower ``k``'s **command latency**: from the moment the plant sent
    follower ``k``'s last sensor frame of the period (``VehiclePosition_k``, the node's trigger) to the
    command's arrival. A command later than ``late_ms`` is *late*; a period without one is *missing*.
@@ -41,6 +42,7 @@ from sdhl_runtime.config import SdhlConfig
 from sdhl_runtime.errors import ConfigError
 
 from .metrics import summarize
+from .vehicles import FOLLOWER_EMERGENCY_DECEL
 from .profiles import PiecewiseAccelProfile
 from .sil import SilRun, _write_json, write_new_rows
 from .world import TRAJECTORY_COLUMNS, World, follower_vehicle
@@ -164,6 +166,7 @@ class Plant:
         self.sim_rejected: Counter = Counter()
         self.commands_checked = 0
         self.commands_out_of_bounds: list[dict[str, Any]] = []
+        self.commands_below_comfort = 0  # in [a_emergency, a_min): only a node's safety layer sends these
         self.broadcast_lag_ns: list[int] = []  # per period: how late the plant itself was
         self.log_frames = 0
         self.stop = False
@@ -230,9 +233,14 @@ class Plant:
         if not isinstance(m, AccelCommand):
             return
         self.commands_checked += 1
+        # Over CAN the plant cannot tell which command a node's safety layer set (the SIL, which can, checks
+        # [a_emergency, a_max] for those and [a_min, a_max] for the rest): here a command is out of bounds outside
+        # the actuator's envelope [a_emergency, a_max], and one below the comfort bound a_min is counted apart.
         vmin, vmax = self.config.vehicle.a_min, self.config.vehicle.a_max
-        if not vmin - _COMMAND_RESOLUTION <= m.accel <= vmax + _COMMAND_RESOLUTION:
+        if not FOLLOWER_EMERGENCY_DECEL - _COMMAND_RESOLUTION <= m.accel <= vmax + _COMMAND_RESOLUTION:
             self.commands_out_of_bounds.append({"t": self.world.t, "follower": m.index, "accel": m.accel})
+        elif m.accel < vmin - _COMMAND_RESOLUTION:
+            self.commands_below_comfort += 1
         link = self.links.get(m.index)
         if link is None:
             return
@@ -388,6 +396,7 @@ class Plant:
             "followers": followers,
             "time_in_mode": time_in_mode, "mode_changes": mode_changes,
             "commands_checked": self.commands_checked, "commands_out_of_bounds": len(self.commands_out_of_bounds),
+            "commands_below_comfort": self.commands_below_comfort,
             "commands_out_of_bounds_detail": self.commands_out_of_bounds[:20],
             "sim_rejected_frames": dict(self.sim_rejected), "plant_broadcast_lag_ms": _lag(self.broadcast_lag_ns),
             "can_frames_logged": self.log_frames, "waited_for_nodes_s": self.waited_s, "wall_time_s": wall_s,

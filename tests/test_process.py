@@ -465,3 +465,16 @@ def test_node_stops_cleanly_on_sigterm_with_stats_and_a_flushed_log(build_dir: P
     frames = list(can.LogReader(str(log)))
     assert len(frames) == s["frames_logged"] == 4 * s["steps"]  # command, status, plan, heartbeat per step
     assert "follower 1 on term0" in out
+
+
+def test_plant_bounds_are_the_actuator_envelope_emergency_braking_counted_apart(tmp_path: Path) -> None:
+    """Over CAN the plant cannot see which command a node's safety layer set: below the comfort bound a_min and
+    down to the emergency capacity is counted as emergency braking, beyond it is out of bounds."""
+    plant = Plant(PlantOptions(profile=scenario(12.0).profile(), channel="fake0", n_followers=2, duration=12.0,
+                               out=tmp_path), bus=ControllersBus([0], {1: MS, 2: MS}, (0, 0)),
+                  clock=lambda: 0, wall=lambda: 0.0)
+    enc = can_dbc.Encoder()
+    for k, accel in ((1, -3.0), (1, -7.5), (2, -9.0), (2, -9.5), (1, 3.5)):
+        plant._take(enc.encode(AccelCommand(k, accel, Mode.SDHL)), 0)
+    assert plant.commands_checked == 5 and plant.commands_below_comfort == 2
+    assert [(c["follower"], c["accel"]) for c in plant.commands_out_of_bounds] == [(2, -9.5), (1, 3.5)]
