@@ -415,8 +415,8 @@ class LeaderPredictions:
     its steps (:func:`hil_sim.metrics.tree_prediction`), scored against what the (recorded) leader did 1 s later.
 
     Called once per SIL step (``SilOptions.on_step``), after the nodes stepped and outside their timed call: when
-    follower 1's node solved the SMPC this step, it reads that step's ``tree()`` (at most ``8 n_max`` doubles) and
-    keeps five numbers. Follower 1's tree is the leader's: the driver model sees only the leader's state, so every
+    follower 1's node solved the SMPC this step, it keeps that step's ``StepResult.prediction`` (the mixture,
+    computed in C) and depth. Follower 1's tree is the leader's: the driver model sees only the leader's state, so every
     follower's tree predicts the same leader.
     """
 

@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from .config import SdhlConfig, finite_number, non_negative_number, positive_number, spec_hash
+from .config import SdhlConfig, driver_from_mapping, spec_hash
 from .adapt import AdaptOptions, OnlineEstimator
 from .errors import ConfigError, SolverError
 from .fallback import AccLaw
@@ -24,7 +24,7 @@ from .state import ControllerInput
 
 DEFAULT_BUILD_DIR = Path("build") / "solvers"
 
-# Must match the enums of codegen/step_template.c.
+# The call interface: codegen/abi.py emits these into the generated <prefix>_abi.h the C includes.
 IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_VP, IN_AP, IN_GAP_P, \
     IN_NPLAN, IN_V0, IN_BETA, IN_SC, IN_ALPHA, IN_SIGMA0, IN_LAMBDA, IN_TAU_R, IN_PLAN = range(20)
 # the leader model's parameters in the input vector, in[IN_V0 + k] for DRIVER_PARAMS[k] (DriverModel's names)
@@ -40,7 +40,7 @@ INFO_LEN = INFO_X0 + 12
 PRED_HORIZON_S = 1.0
 SOLVER_NAMES = {0: "ipm", 1: "daqp"}
 STATUS_NAMES = {0: "ok", 1: "max_iter", 2: "numerical", 3: "bad_input"}
-_ST_BAD_INPUT = 3
+_ST_BAD_INPUT = next(code for code, name in STATUS_NAMES.items() if name == "bad_input")
 TREE_FIELDS = ("parent", "depth", "prob", "a_leader", "a_pred", "v_leader", "radar_gap", "p_branch")
 
 _DP = ctypes.POINTER(ctypes.c_double)
@@ -102,7 +102,7 @@ def driver_vector(driver: Any) -> tuple[float, ...]:
 
 def write_driver(buf: Any, values: tuple[float, ...]) -> None:
     """Write the leader model's parameters (``DRIVER_PARAMS`` order) into the step's input vector."""
-    buf[IN_V0:IN_V0 + len(DRIVER_PARAMS)] = values
+    buf[IN_V0:IN_V0 + DRV_LEN] = values
 
 
 def library_path(config: SdhlConfig, build_dir: Path = DEFAULT_BUILD_DIR) -> Path:
@@ -163,7 +163,7 @@ class Controller:
         # the leader model the library was generated for; the configuration's, by the spec hash
         fn["default_driver"].argtypes = (ctypes.c_void_p,)
         fn["default_driver"](ctypes.addressof(self._in))
-        self.default_driver: tuple[float, ...] = tuple(self._in[IN_V0:IN_V0 + len(DRIVER_PARAMS)])
+        self.default_driver: tuple[float, ...] = tuple(self._in[IN_V0:IN_V0 + DRV_LEN])
         if self.default_driver != driver_vector(self.config.driver):
             raise SolverError(f"{lib_path} was generated for the leader model {self.default_driver}, the "
                               f"configuration says {driver_vector(self.config.driver)}; "
@@ -235,7 +235,7 @@ class Controller:
     @property
     def driver(self) -> tuple[float, ...]:
         """The leader model's parameters the next step uses (``DRIVER_PARAMS`` order)."""
-        return tuple(self._in[IN_V0:IN_V0 + len(DRIVER_PARAMS)])
+        return tuple(self._in[IN_V0:IN_V0 + DRV_LEN])
 
     def interrupt(self) -> None:
         """Say that the next step does not follow the last one (no step ran for a period): the estimator, if any,
@@ -258,22 +258,16 @@ class Controller:
         if values is None:
             write_driver(self._in, self.default_driver)
             return
-        if isinstance(values, Mapping):
-            unknown = sorted(set(values) - set(DRIVER_PARAMS))
-            if unknown:
-                raise ConfigError(f"driver.{unknown[0]}",
-                                  f"not a run-time parameter; valid: {', '.join(DRIVER_PARAMS)}")
-            values = tuple(values.get(k, d) for k, d in zip(DRIVER_PARAMS, self.default_driver))
-        values = tuple(values)
-        if len(values) != len(DRIVER_PARAMS):
-            raise ConfigError("driver", f"needs {len(DRIVER_PARAMS)} values ({', '.join(DRIVER_PARAMS)}), "
-                                        f"got {len(values)}")
-        checked = []
-        for name, value in zip(DRIVER_PARAMS, values):
-            check = non_negative_number if name in ("sigma0", "lam") else (
-                finite_number if name == "alpha" else positive_number)
-            checked.append(float(check(f"driver.{name}", value)))
-        write_driver(self._in, tuple(checked))
+        if not isinstance(values, Mapping):
+            values = tuple(values)
+            if len(values) != DRV_LEN:
+                raise ConfigError("driver", f"needs {DRV_LEN} values ({', '.join(DRIVER_PARAMS)}), got {len(values)}")
+            values = dict(zip(DRIVER_PARAMS, values))
+        unknown = sorted(set(values) - set(DRIVER_PARAMS))
+        if unknown:
+            raise ConfigError(f"driver.{unknown[0]}", f"not a run-time parameter; valid: {', '.join(DRIVER_PARAMS)}")
+        # DriverModel's own checks (one line naming the field), on the generated model with these values
+        write_driver(self._in, driver_vector(driver_from_mapping(values, self.config.driver)))
 
     # -- inspection (not in the hot path) ---------------------------------------------------------------------
 

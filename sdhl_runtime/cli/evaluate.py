@@ -269,7 +269,6 @@ def run(args: argparse.Namespace) -> int:
 def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
     """``--adapt both``: the campaign without adaptation, then with it (the baseline's runs, which do not depend on
     it, are reused), then the paired comparison: ``adaptation.json``, ``adaptation.md``, ``fig_adaptation.png``."""
-    import json
     import shutil
 
     from hil_sim import adaptation
@@ -279,18 +278,18 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
     code = _campaign(args, config.with_adapt(False), cells, outs["off"], emit=not args.json)
     if code != 0:
         return code
-    (outs["on"] / "runs").mkdir(parents=True, exist_ok=True)
-    for f in (outs["off"] / "runs").glob("*__baseline__*.json"):
-        if not (outs["on"] / "runs" / f.name).exists():
-            shutil.copy2(f, outs["on"] / "runs" / f.name)
+    stores = {mode: ev.RunStore(out) for mode, out in outs.items()}
+    for cell in cells:  # the baseline's runs do not depend on adaptation: the second campaign reuses them
+        src, dst = (stores[mode].path(ev.RunSpec(cell, "baseline", 0)) for mode in ("off", "on"))
+        if src.exists() and not dst.exists():
+            shutil.copy2(src, dst)
     code = _campaign(args, config.with_adapt(True), cells, outs["on"], emit=not args.json)
     if code != 0:
         return code
-    records = {}
-    for mode, out in outs.items():
-        records[mode] = {}
+    records: dict[str, dict[str, Any]] = {mode: {} for mode in outs}
+    for mode, store in stores.items():
         for cell in cells:
-            path = out / "runs" / f"{cell.id}__sdhl__s0000.json"
+            path = store.path(ev.RunSpec(cell, "sdhl", 0))
             if path.exists():
                 records[mode][cell.id] = json.loads(path.read_text())
     doc = adaptation.compare(cells, records["off"], records["on"])

@@ -224,11 +224,6 @@ def time_steps(ctrl: Controller, states: Sequence[ControllerInput], repeat: int,
     return out
 
 
-def _pct(values: Sequence[float], q: float) -> float:
-    s = sorted(values)
-    return s[min(int(round(q / 100.0 * (len(s) - 1))), len(s) - 1)]
-
-
 def adaptation_cost(cfg: SdhlConfig, build_dir: Path, states: Sequence[ControllerInput], repeat: int) -> dict[str, Any]:
     """The online estimator's cost in the runtime (issue 16: at most 5 us per step): on the same states, in
     interleaved passes, the estimator's C call alone (timed from Python, ctypes included) and the whole step
@@ -258,7 +253,7 @@ def adaptation_cost(cfg: SdhlConfig, build_dir: Path, states: Sequence[Controlle
             t_est.append((t3 - t2) / 1e3)
     out = {"samples": len(t_est), "nodes": cfg.n_nodes}
     for name, xs in (("estimator_call_us", t_est), ("step_off_us", t_off), ("step_on_us", t_on)):
-        out[name] = {"median": _pct(xs, 50), "p99": _pct(xs, 99)}
+        out[name] = {"median": _percentile(xs, 50), "p99": _percentile(xs, 99)}
     out["step_on_over_off"] = out["step_on_us"]["median"] / out["step_off_us"]["median"]
     out["estimator_state"] = est.state()
     return out
