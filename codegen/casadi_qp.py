@@ -8,7 +8,7 @@ of eq. 16 depends on the tree only through per-depth aggregates:
 
 ``P_d`` the probability mass at depth ``d``, ``PNL_d`` the non-leaf mass at depth ``d``, ``F_d = sum pi_i f_i``.
 The generated function ``<prefix>_condense(P, PNL, F) -> (H, g)`` returns ``1/2 U'HU + g'U`` form.
-This is the only module that imports casadi.
+With codegen/symbolic.py, the only modules that import casadi.
 """
 
 from __future__ import annotations
@@ -19,19 +19,18 @@ import numpy as np
 
 from sdhl_runtime.config import SdhlConfig
 
-from .model import NX, LinearModel
+from .symbolic import STATE, input_response
 
 
 def condense_function(config: SdhlConfig, name: str) -> Any:
     import casadi as ca
 
     N = config.tree.horizon
-    model = LinearModel.from_config(config)
-    gamma = model.input_response(N)
+    gamma = input_response(config)
     Q = ca.DM(np.diag(config.weights.Q))
     P = ca.SX.sym("P", N)
     PNL = ca.SX.sym("PNL", N)
-    F = ca.SX.sym("F", NX, N)
+    F = ca.SX.sym("F", len(STATE), N)
     H = ca.SX.zeros(N, N)
     g = ca.SX.zeros(N, 1)
     for d in range(1, N + 1):

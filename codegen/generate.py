@@ -27,7 +27,7 @@ from sdhl_runtime.errors import InternalError
 from sdhl_runtime.solver import PRED_HORIZON_S
 
 from .abi import abi_header
-from .model import GAP_ERR_PRED, LinearModel
+from .symbolic import STATE, generate_model_c, input_response
 
 TEMPLATE = Path(__file__).with_name("step_template.c")
 BACKUP_TEMPLATE = Path(__file__).with_name("backup_daqp.c")
@@ -49,10 +49,9 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
 
     prefix = config.solver_name
     N = config.tree.horizon
-    model = LinearModel.from_config(config)
-    gamma = model.input_response(N)
-    gap_rows = gamma[:, GAP_ERR_PRED, :]
+    gap_rows = input_response(config)[:, STATE.index("gap_err_pred"), :]
     cond_c, cond_h, sz_iw, sz_w = generate_condense_c(config, prefix)
+    model_c, model_h = generate_model_c(config, prefix)
     if sz_iw > 64:
         raise InternalError(f"condense needs {sz_iw} integer work entries, the template has 64")
     v, w, d = config.vehicle, config.weights, config.driver
@@ -63,7 +62,6 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         horizon=N,
         n_max=config.n_nodes,
         branches=d.n_branches,
-        model_id=MODELS.index(d.model),
         branching_id=BRANCHINGS.index(d.branching),
         gh_z=_c_list(gauss_hermite(d.n_branches)[0]),
         gh_w=_c_list(gauss_hermite(d.n_branches)[1]),
@@ -87,12 +85,8 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         M=repr(config.hinge_weight),
         risk_cvar=1 if (w.risk == "cvar" and config.hinge_weight > 0) else 0,
         cvar_scale=repr(1.0 / (1.0 - w.cvar_alpha)),
-        desired_gap=repr(v.desired_gap),
-        vehicle_length=repr(v.vehicle_length),
         sqrt2=repr(math.sqrt(2.0)),
         inv_sqrt_2pi=repr(1.0 / math.sqrt(2.0 * math.pi)),
-        A=_c_list(model.A.ravel()),
-        C=_c_list(model.C.ravel()),
         gap_rows=", ".join("{" + _c_list(row) + "}" for row in gap_rows),
         gap_row_nonzero=", ".join("1" if np.any(row != 0.0) else "0" for row in gap_rows),
         condense_sz_w=max(sz_w, 1),
@@ -107,6 +101,9 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         # CasADi's fixed calling convention passes work arrays this function does not need
         f"{prefix}_condense.c": banner + '#pragma GCC diagnostic ignored "-Wunused-parameter"\n' + cond_c,
         f"{prefix}_condense.h": cond_h,
+        # the same convention: no work arrays, an unused memory index
+        f"{prefix}_model.c": banner + '#pragma GCC diagnostic ignored "-Wunused-parameter"\n' + model_c,
+        f"{prefix}_model.h": model_h,
         f"{prefix}_abi.h": abi_header(prefix),
         f"{prefix}_step.c": step,
         f"{prefix}_adapt.c": adapt,
@@ -204,7 +201,8 @@ def _gcc_version() -> str:
 
 
 # The generator's own sources: a change to any of them can change the emitted C.
-_GENERATOR_SOURCES = tuple(Path(__file__).with_name(n) for n in ("generate.py", "casadi_qp.py", "model.py", "abi.py"))
+_GENERATOR_SOURCES = tuple(Path(__file__).with_name(n)
+                           for n in ("generate.py", "casadi_qp.py", "symbolic.py", "model.py", "abi.py"))
 
 
 @lru_cache(maxsize=1)

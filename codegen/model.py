@@ -41,9 +41,13 @@ class LinearModel:
         return cls(A=A, B=B, C=C)
 
     def input_response(self, horizon: int) -> np.ndarray:
-        """Gamma[d-1] (5 x N): d x_d / d U for depth d = 1..N; column k is A^(d-1-k) B for k < d."""
-        gamma = np.zeros((horizon, NX, horizon))
-        for d in range(1, horizon + 1):
-            for k in range(d):
-                gamma[d - 1, :, k] = np.linalg.matrix_power(self.A, d - 1 - k) @ self.B
-        return gamma
+        return input_response(self.A, self.B, horizon)
+
+
+def input_response(A: np.ndarray, B: np.ndarray, horizon: int) -> np.ndarray:
+    """Gamma[d-1] (n x N) of ``x+ = A x + B u``: d x_d / d U for depth d = 1..N; column k is A^(d-1-k) B for k < d."""
+    gamma = np.zeros((horizon, A.shape[0], horizon))
+    for d in range(1, horizon + 1):
+        for k in range(d):
+            gamma[d - 1, :, k] = np.linalg.matrix_power(A, d - 1 - k) @ B
+    return gamma

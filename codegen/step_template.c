@@ -22,6 +22,7 @@
 
 #include "${prefix}_abi.h"
 #include "${prefix}_condense.h"
+#include "${prefix}_model.h"
 #ifndef SDHL_NO_BACKUP
 #include "${prefix}_backup.h"
 #endif
@@ -38,7 +39,6 @@
 #define N_H $horizon            /* horizon N */
 #define NMAX $n_max             /* nodes including the root */
 #define M_INT $branches         /* children per branching: intervals (paper) or Gauss-Hermite points */
-#define MODEL $model_id           /* leader model: 0 paper OVM (eq. 11), 1 FVDM, 2 FVDM with persistence (OU) */
 #define BRANCHING $branching_id   /* 0 the paper's intervals (eq. 13-14), 1 Gauss-Hermite points */
 /* Risk term: 0 the paper's hinge M sum pi max(x3 - e, 0); 1 Rockafellar-Uryasev CVaR_alpha of the gap shortfall
  * x3 - e over the tree's nodes, M P (eta + 1/(1-alpha) sum_i q_i max(x3_i - e - eta, 0)) with q = pi / P, P the
@@ -70,8 +70,6 @@ static const double QW[NX] = {$Q};
 static const double E_HINGE = $e;
 static const double M_HINGE = $M;
 static const double CVAR_SCALE = $cvar_scale; /* 1 / (1 - alpha) */
-static const double DESIRED_GAP = $desired_gap;
-static const double VEHICLE_LENGTH = $vehicle_length;
 static const double SQRT2 = $sqrt2;
 static const double INV_SQRT_2PI = $inv_sqrt_2pi;
 static const double MASS_FLOOR = 1e-250;
@@ -82,8 +80,6 @@ static const double PROB_FLOOR = 1e-12;
 /* scale of the primal residuals: the box [AMIN, AMAX] and the hinge offsets are metres and m/s^2 of order 1-10 */
 static const double PRIMAL_SCALE = 1.0 + (AMAX > -AMIN ? AMAX : -AMIN);
 /* x+ = A x + B u + C w (eq. 6-9), row-major */
-static const double A_DYN[NX * NX] = {$A};
-static const double C_DYN[NX * 2] = {$C};
 /* GAP_ROW[d-1][k]: d(x_d(3))/d(u_k), the hinge's row of Gamma_d; zero for d <= 2 (actuator lag) */
 static const double GAP_ROW[N_H][N_H] = {$gap_rows};
 static const int GAP_ROW_NONZERO[N_H] = {$gap_row_nonzero};
@@ -109,15 +105,12 @@ typedef struct {
     int parent[NMAX], depth[NMAX], n_children[NMAX];
     double prob[NMAX], p_branch[NMAX], a_leader[NMAX], a_pred[NMAX], v_leader[NMAX], radar_gap[NMAX];
     double free_resp[NMAX][NX], x0[NX], v_hv;
-    /* this step's leader model (from the input): v0, beta, s_c, alpha, sigma0, lambda, tau_r; tanh(alpha) */
-    struct { double v0, beta, sc, alpha, sigma0, lam, tau_r, tanh_alpha; } drv;
+    /* this step's leader model (from the input, DRV_* order) */
+    double drv[DRV_LEN];
     /* the distribution of each node's children (eq. 13-14): moments, and the upper tails of the interior
      * edges 1..m-1 (the outer two are computed only when an end interval is added, see cand_value) */
     double kid_mean[NMAX], kid_sd[NMAX], kid_tail[NMAX][M_INT + 1];
     double pred_csum[NMAX]; /* predict_leader: the children's summed probability per node */
-    /* v_op at the radar gap of a node's children, which all children of one parent share */
-    double kid_vop[NMAX];
-    unsigned char kid_vop_ok[NMAX];
     /* candidates (creation order = index) and the heap of the best candidate of each sibling group, max by
      * realisation probability, ties by creation order; cand_next chains a group in that order */
     int heap_n, cand_n;
@@ -234,10 +227,6 @@ void ${prefix}_discretise(double mean, double sd, double *prob, double *value) {
     }
 }
 
-static double optimal_velocity(const ws_t *w, double s) {
-    return w->drv.v0 / 2.0 * (tanh(s / w->drv.sc - w->drv.alpha) + w->drv.tanh_alpha);
-}
-
 /* ---------------------------------------------------------------- scenario tree (section 3.4) */
 
 static int cand_better(const ws_t *w, int a, int b) {
@@ -282,26 +271,17 @@ static void heap_replace_top(ws_t *w, struct heap_entry e) {
  * overall is always the best of some group's head, so the nodes are added in exactly the order a heap of all
  * candidates gives (the paper's rule), with a heap of at most one entry per node instead of m. */
 static void push_children(ws_t *w, int node) {
-    double mean, sd, p[M_INT], vop;
+    double mean, sd, p[M_INT];
     int i, head = -1;
     if (w->depth[node] >= N_H) return;
-    if (node == 0) {
-        vop = optimal_velocity(w, w->radar_gap[0]);
-    } else {
-        int par = w->parent[node];
-        if (!w->kid_vop_ok[par]) {
-            w->kid_vop[par] = optimal_velocity(w, w->radar_gap[node]);
-            w->kid_vop_ok[par] = 1;
-        }
-        vop = w->kid_vop[par];
+    {
+        /* the leader model (eq. 11 or a relative, generated from codegen/symbolic.py): mean and spread of the
+         * leader's next acceleration from its state (v, s, a, v_HV) at this node */
+        const double x[4] = {w->v_leader[node], w->radar_gap[node], w->a_leader[node], w->v_hv};
+        const double *arg[2] = {w->drv, x};
+        double *res[2] = {&mean, &sd};
+        ${prefix}_leader_moments(arg, res, 0, 0, 0);
     }
-    /* eq. 11 and its relatives: the same operations as branch_moments of the reference */
-    mean = w->drv.beta * (vop - w->v_leader[node]);
-    if (MODEL != 0) {
-        mean = clampd(mean + w->drv.lam * (w->v_hv - w->v_leader[node]), AMIN, AMAX);
-        if (MODEL == 2) mean = w->a_leader[node] + DT / w->drv.tau_r * (mean - w->a_leader[node]);
-    }
-    sd = w->drv.sigma0 * sqrt((w->v_leader[node] > 0.0 ? w->v_leader[node] : 0.0) * DT);
     w->kid_mean[node] = mean;
     w->kid_sd[node] = sd;
     if (BRANCHING == 1) {
@@ -351,12 +331,11 @@ static double pred_accel(const double *in, int d, double a_leader) {
 
 static void add_node(ws_t *w, int parent, double p_branch, double prob, double a_leader, double a_pred,
                      double v_hv) {
-    int n = w->n_nodes++, k, j;
+    int n = w->n_nodes++;
     int d = w->depth[parent] + 1;
     w->parent[n] = parent;
     w->depth[n] = d;
     w->n_children[n] = 0;
-    w->kid_vop_ok[n] = 0;
     w->n_children[parent] += 1;
     w->p_branch[n] = p_branch;
     w->prob[n] = prob;
@@ -367,11 +346,13 @@ static void add_node(ws_t *w, int parent, double p_branch, double prob, double a
     w->v_leader[n] = w->v_leader[parent] + DT * a_leader;
     if (w->v_leader[n] < 0.0) w->v_leader[n] = 0.0;
     if (d > w->depth_max) w->depth_max = d;
-    for (k = 0; k < NX; ++k) {
-        double acc = 0.0;
-        for (j = 0; j < NX; ++j) acc += A_DYN[k * NX + j] * w->free_resp[parent][j];
-        acc += C_DYN[k * 2 + 0] * a_leader + C_DYN[k * 2 + 1] * a_pred;
-        w->free_resp[n][k] = acc;
+    {
+        /* Definition 1 with U = 0 (generated): the free response from the parent's under this transition's
+         * disturbance */
+        const double dist[2] = {a_leader, a_pred};
+        const double *arg[2] = {w->free_resp[parent], dist};
+        double *res[1] = {w->free_resp[n]};
+        ${prefix}_free_step(arg, res, 0, 0, 0);
     }
 }
 
@@ -385,7 +366,6 @@ static void grow_tree(ws_t *w, const double *in) {
     w->parent[0] = -1;
     w->depth[0] = 0;
     w->n_children[0] = 0;
-    w->kid_vop_ok[0] = 0;
     w->prob[0] = 1.0;
     w->p_branch[0] = 1.0;
     w->a_leader[0] = in[IN_AL];
@@ -934,10 +914,14 @@ void ${prefix}_default_driver(double *in) {
     for (k = 0; k < DRV_LEN; ++k) in[IN_V0 + k] = DEFAULT_DRIVER[k];
 }
 
-/* Whether the leader model of in[] is usable: v0, beta, s_c, tau_r > 0; sigma0, lambda >= 0 (finite: checked). */
+/* Whether the leader model of in[] is usable: inside the parameter schema (sdhl_runtime.config.DRIVER_SCHEMA,
+ * generated; finiteness is checked before). */
 static int driver_ok(const double *in) {
-    return in[IN_V0] > 0.0 && in[IN_BETA] > 0.0 && in[IN_SC] > 0.0 && in[IN_TAU_R] > 0.0 && in[IN_SIGMA0] >= 0.0
-           && in[IN_LAMBDA] >= 0.0;
+    double ok = 0.0;
+    const double *arg[1] = {in + IN_V0};
+    double *res[1] = {&ok};
+    ${prefix}_driver_valid(arg, res, 0, 0, 0);
+    return ok != 0.0;
 }
 
 /* Input layout (double in[]): follower_index, v, a, v_L, a_L, gap_to_ego (h_L), radar_gap (s),
@@ -955,20 +939,15 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
         info[INFO_STATUS] = ST_BAD_INPUT;
         return ST_BAD_INPUT;
     }
-    w->drv.v0 = in[IN_V0];
-    w->drv.beta = in[IN_BETA];
-    w->drv.sc = in[IN_SC];
-    w->drv.alpha = in[IN_ALPHA];
-    w->drv.sigma0 = in[IN_SIGMA0];
-    w->drv.lam = in[IN_LAMBDA];
-    w->drv.tau_r = in[IN_TAU_R];
-    w->drv.tanh_alpha = tanh(w->drv.alpha);
-    /* Definition 1: x = [h_L* - h_L, v_L - v, h_P* - h_P, v_P - v, a] */
-    x0[0] = (follower * DESIRED_GAP + (follower - 1) * VEHICLE_LENGTH) - in[IN_GAP_L];
-    x0[1] = in[IN_VL] - in[IN_V];
-    x0[2] = DESIRED_GAP - in[IN_GAP_P];
-    x0[3] = in[IN_VP] - in[IN_V];
-    x0[4] = in[IN_A];
+    memcpy(w->drv, in + IN_V0, sizeof w->drv);
+    {
+        /* Definition 1 (generated): x = [h_L* - h_L, v_L - v, h_P* - h_P, v_P - v, a] */
+        const double meas[7] = {(double)follower, in[IN_V], in[IN_A], in[IN_VL], in[IN_GAP_L], in[IN_VP],
+                                in[IN_GAP_P]};
+        const double *arg[1] = {meas};
+        double *res[1] = {x0};
+        ${prefix}_initial_state(arg, res, 0, 0, 0);
+    }
     ${prefix}_command_bounds(in[IN_V], &w->lb, &w->ub);
     grow_tree(w, in);
     predict_leader(w, info + INFO_PRED_V);

@@ -80,6 +80,14 @@ MODELS = ("paper", "fvdm", "ou_fvdm")
 BRANCHINGS = ("paper", "gauss_hermite")
 
 
+# The leader model's parameters, in the order of the compiled step's input (sdhl_runtime.solver.DRIVER_PARAMS),
+# each with the region where it is valid: "positive", "non_negative" or "finite". DriverModel checks them, and the
+# step's check of its run-time parameters is generated from the same table (codegen/symbolic.py).
+DRIVER_SCHEMA = (("v0", "positive"), ("beta", "positive"), ("s_c", "positive"), ("alpha", "finite"),
+                 ("sigma0", "non_negative"), ("lam", "non_negative"), ("tau_r", "positive"))
+_REGION_CHECKS = {"positive": positive_number, "non_negative": non_negative_number, "finite": finite_number}
+
+
 @dataclass(frozen=True)
 class DriverModel:
     """Stochastic model of the human leader: the paper's OVM (eq. 11-14, Table 2) and its relatives."""
@@ -97,18 +105,11 @@ class DriverModel:
     branches: int = 3  # Gauss-Hermite points per branching ("gauss_hermite")
 
     def __post_init__(self) -> None:
-        positive_number("driver.v0", self.v0)
-        positive_number("driver.beta", self.beta)
-        positive_number("driver.s_c", self.s_c)
-        finite_number("driver.alpha", self.alpha)
-        sigma0 = finite_number("driver.sigma0", self.sigma0)
-        if sigma0 < 0:
-            raise ConfigError("driver.sigma0", f"must be >= 0, got {sigma0}")
+        for name, region in DRIVER_SCHEMA:
+            _REGION_CHECKS[region](f"driver.{name}", getattr(self, name))
         _check_int("driver.intervals", self.intervals, 1, 64)
         if self.model not in MODELS:
             raise ConfigError("driver.model", f"must be one of {', '.join(MODELS)}, got {self.model!r}")
-        non_negative_number("driver.lam", self.lam)
-        positive_number("driver.tau_r", self.tau_r)
         if self.branching not in BRANCHINGS:
             raise ConfigError("driver.branching", f"must be one of {', '.join(BRANCHINGS)}, got {self.branching!r}")
         _check_int("driver.branches", self.branches, 1, 9)

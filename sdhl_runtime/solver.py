@@ -16,7 +16,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from .config import SdhlConfig, driver_from_mapping, spec_hash
+from .config import DRIVER_SCHEMA, SdhlConfig, driver_from_mapping, spec_hash
 from .adapt import AdaptOptions, OnlineEstimator
 from .errors import ConfigError, SolverError
 from .fallback import AccLaw
@@ -28,7 +28,7 @@ DEFAULT_BUILD_DIR = Path("build") / "solvers"
 IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_VP, IN_AP, IN_GAP_P, \
     IN_NPLAN, IN_V0, IN_BETA, IN_SC, IN_ALPHA, IN_SIGMA0, IN_LAMBDA, IN_TAU_R, IN_PLAN = range(20)
 # the leader model's parameters in the input vector, in[IN_V0 + k] for DRIVER_PARAMS[k] (DriverModel's names)
-DRIVER_PARAMS = ("v0", "beta", "s_c", "alpha", "sigma0", "lam", "tau_r")
+DRIVER_PARAMS = tuple(name for name, _ in DRIVER_SCHEMA)
 DRV_V0, DRV_BETA, DRV_SC, DRV_ALPHA, DRV_SIGMA0, DRV_LAMBDA, DRV_TAU_R, DRV_LEN = range(8)
 (INFO_U0, INFO_OBJECTIVE, INFO_STATUS, INFO_ITERS, INFO_NODES, INFO_DEPTH, INFO_T_TREE, INFO_T_CONDENSE,
  INFO_T_SOLVE, INFO_T_TOTAL, INFO_X0) = range(11)

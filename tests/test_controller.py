@@ -479,8 +479,8 @@ def test_iso15622_limits_bound_the_plan_by_speed_and_match_the_reference():
     fn.argtypes = (ctypes.c_double, ctypes.c_void_p, ctypes.c_void_p)
     lo, hi = ctypes.c_double(), ctypes.c_double()
     # ISO 15622's envelope inside the vehicle's [-5, 3]: its +4 below 5 m/s is capped at 3
-    for v, want in ((0.0, (-5.0, 3.0)), (5.0, (-5.0, 3.0)), (12.5, (-4.25, 3.0)), (16.0, (-3.9, 4.0 - 2.0 * 11.0 / 15.0)),
-                    (20.0, (-3.5, 2.0)), (33.0, (-3.5, 2.0))):
+    for v, want in ((0.0, (-5.0, 3.0)), (5.0, (-5.0, 3.0)), (12.5, (-4.25, 3.0)),
+                    (16.0, (-3.9, 4.0 - 2.0 * 11.0 / 15.0)), (20.0, (-3.5, 2.0)), (33.0, (-3.5, 2.0))):
         fn(v, ctypes.byref(lo), ctypes.byref(hi))
         assert (lo.value, hi.value) == pytest.approx(want, abs=1e-12)
         assert config.vehicle.command_bounds(v) == pytest.approx(want, abs=1e-12)

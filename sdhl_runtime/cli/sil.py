@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import PROJECT_ERRORS, ConfigError
-from .common import add_adapt, add_build_dir, add_bus, add_driver_params, add_json, config_from_args, print_json, writable_dir
+from .common import (add_adapt, add_build_dir, add_bus, add_driver_params, add_json, config_from_args, print_json,
+                     writable_dir)
 
 DEFAULTS = {1: (2.0, 2.0), 2: (-6.0, 5.0)}  # case -> (accel, range)
 SUMMARY = ("collisions", "min_gap", "accel_range", "min_ps", "fft_mean_magnitude", "fft_mean_frequency",
