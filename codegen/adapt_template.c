@@ -22,8 +22,10 @@
 
 #include "${prefix}_abi.h"
 
-#define MODEL $model_id
-#define NP (MODEL == 2 ? 4 : (MODEL == 1 ? 3 : 2)) /* regression coefficients */
+#define MODEL_ID $model_id
+#define HAS_ESTIMATOR (MODEL_ID >= 0 && MODEL_ID <= 2) /* the models whose linear form is written below */
+#define MODEL (HAS_ESTIMATOR ? MODEL_ID : 0)             /* (init refuses a model without one) */
+#define NP (MODEL == 2 ? 4 : (MODEL == 1 ? 3 : 2))      /* regression coefficients */
 #define PRED_STEPS $pred_steps                     /* the step's prediction horizon (INFO_PRED_*), steps */
 #define RING PRED_STEPS
 
@@ -91,11 +93,12 @@ void ${prefix}_adapt_interrupt(void *workspace) {
     e->ring_n = e->ring_head = 0;
 }
 
-/* Set up with the prior in[IN_V0 .. IN_TAU_R] and the options opt[ADAPT_OPT_LEN]; 0, or -1 for an option out of
- * range (then the workspace is not usable). */
+/* Set up with the prior in[IN_V0 .. IN_TAU_R] and the options opt[ADAPT_OPT_LEN]; 0, -1 for an option out of
+ * range, -2 for a leader model this estimator has no linear form of (then the workspace is not usable). */
 int ${prefix}_adapt_init(void *workspace, const double *in, const double *opt) {
     adapt_t *e = (adapt_t *)workspace;
     int i;
+    if (!HAS_ESTIMATOR) return -2;
     for (i = 0; i < ADAPT_OPT_LEN; ++i)
         if (!isfinite(opt[i])) return -1;
     for (i = 0; i < DRV_LEN; ++i)

@@ -108,7 +108,11 @@ class OnlineEstimator:
                                  "state": (ctypes.c_void_p,) * 2}.get(name, (ctypes.c_void_p,))
         fn["update"].restype = ctypes.c_int
         fn["init"].restype = ctypes.c_int
-        if fn["init"](ws, buf, ctypes.addressof(self._opt)) != 0:
+        code = fn["init"](ws, buf, ctypes.addressof(self._opt))
+        if code == -2:
+            raise ConfigError("adapt", "the online estimator has no linear form of this leader model "
+                              "(codegen/adapt_template.c knows paper, fvdm and ou_fvdm)")
+        if code != 0:
             raise ConfigError("adapt", f"the estimator refused its prior or options {self.options}")
         # with the previous step's info (its tree's 1 s prediction), or without (None: no step ran on the last sample)
         self._update = fn["update"]

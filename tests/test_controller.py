@@ -356,9 +356,9 @@ def test_generate_rebuilds_when_the_c_template_changes(tmp_path, monkeypatch):
     """The spec hash covers the configuration; the build digest covers the rest (template, flags, versions)."""
     import codegen.generate as gen
 
-    template = tmp_path / "step_template.c"
-    template.write_text(gen.TEMPLATE.read_text())
-    monkeypatch.setattr(gen, "TEMPLATE", template)
+    template = tmp_path / "qp_template.c"
+    template.write_text(gen.SOLVER_UNITS["qp.c"].read_text())
+    monkeypatch.setitem(gen.SOLVER_UNITS, "qp.c", template)
     gen.build_digest.cache_clear()
     config = SDHL.with_nodes(8)
     assert gen.build(config, tmp_path / "b").reused is False

@@ -153,7 +153,8 @@ def test_firmware_folder_builds_with_the_target_compiler_alone(m7, tmp_path):
     shutil.copytree(built.firmware, folder)
     assert sorted(p.name for p in folder.iterdir()) == sorted(
         ["Makefile", "README.txt", "main.c", "sdhl_n50.h", "sdhl_n50_abi.h", "sdhl_n50_adapt.c",
-         "sdhl_n50_condense.c", "sdhl_n50_condense.h", "sdhl_n50_step.c"])
+         "sdhl_n50_condense.c", "sdhl_n50_condense.h", "sdhl_n50_model.c", "sdhl_n50_model.h", "sdhl_n50_qp.c",
+         "sdhl_n50_solver.h", "sdhl_n50_step.c", "sdhl_n50_tree.c"])
     main = (folder / "main.c").read_text()
     assert len(main.splitlines()) <= 25 and "malloc" not in main and "static double workspace" in main
     if shutil.which("make") is None:
