@@ -10,7 +10,7 @@ _PREFIXES = ("IN", "INFO", "DRV", "ADAPT_OPT", "ADAPT_STATE")
 
 
 def layout() -> dict[str, list[tuple[str, int]]]:
-    """``{group: [(name, value), ...]}`` for the groups IN, INFO, DRV, ADAPT_OPT, ADAPT_STATE and ST, each in
+    """``{group: [(name, value), ...]}`` for the groups IN, INFO, DRV, ADAPT_OPT, ADAPT_STATE, ST and TREE, each in
     value order; ``*_LEN`` entries give a group's length."""
     from sdhl_runtime import adapt, solver
 
@@ -26,6 +26,9 @@ def layout() -> dict[str, list[tuple[str, int]]]:
                         groups[g].append((name, value))
                     break
     groups["ST"] = [(f"ST_{n.upper()}", code) for code, n in sorted(solver.STATUS_NAMES.items())]
+    # the tree's layout in <prefix>_tree's output: field k of node i at out[k * n_max + i]
+    groups["TREE"] = [*((f"TREE_{n.upper()}", k) for k, n in enumerate(solver.TREE_FIELDS)),
+                      ("TREE_LEN", len(solver.TREE_FIELDS))]
     for entries in groups.values():
         entries.sort(key=lambda kv: (kv[1], kv[0]))
     return groups

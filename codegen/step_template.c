@@ -150,19 +150,19 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     return status;
 }
 
-/* Copy the last tree out (parent, depth, prob, a_leader, a_pred, v_leader, radar_gap, p_branch): n_nodes doubles each. */
+/* Copy the last tree out, field by field in the TREE_* layout of the ABI: n_nodes doubles each. */
 int ${prefix}_tree(const void *workspace, double *out) {
     const ws_t *w = (const ws_t *)workspace;
     int i, n = w->n_nodes;
     for (i = 0; i < n; ++i) {
-        out[0 * NMAX + i] = w->parent[i];
-        out[1 * NMAX + i] = w->depth[i];
-        out[2 * NMAX + i] = w->prob[i];
-        out[3 * NMAX + i] = w->a_leader[i];
-        out[4 * NMAX + i] = w->a_pred[i];
-        out[5 * NMAX + i] = w->v_leader[i];
-        out[6 * NMAX + i] = w->radar_gap[i];
-        out[7 * NMAX + i] = w->p_branch[i];
+        out[TREE_PARENT * NMAX + i] = w->parent[i];
+        out[TREE_DEPTH * NMAX + i] = w->depth[i];
+        out[TREE_PROB * NMAX + i] = w->prob[i];
+        out[TREE_A_LEADER * NMAX + i] = w->a_leader[i];
+        out[TREE_A_PRED * NMAX + i] = w->a_pred[i];
+        out[TREE_V_LEADER * NMAX + i] = w->v_leader[i];
+        out[TREE_RADAR_GAP * NMAX + i] = w->radar_gap[i];
+        out[TREE_P_BRANCH * NMAX + i] = w->p_branch[i];
     }
     return n;
 }

@@ -142,11 +142,11 @@ def _layout() -> tuple[list[tuple[str, int]], list[tuple[str, int]], list[tuple[
     return groups["IN"], groups["INFO"], groups["ST"]
 
 
-def _adapt_layout() -> list[tuple[str, int]]:
+def _estimator_and_tree_layout() -> list[tuple[str, int]]:
     from .abi import layout
 
     groups = layout()
-    return [*groups["ADAPT_OPT"], *groups["ADAPT_STATE"]]
+    return [*groups["ADAPT_OPT"], *groups["ADAPT_STATE"], *groups["TREE"]]
 
 
 def header_source(config: SdhlConfig, target: Target, workspace_bytes: int) -> str:
@@ -190,9 +190,9 @@ def header_source(config: SdhlConfig, target: Target, workspace_bytes: int) -> s
         f"void {p}_adapt_interrupt(void *adapt_ws);",
         f"void {p}_adapt_reset(void *adapt_ws);",
         f"void {p}_adapt_state(const void *adapt_ws, double *out);",
-        *(f"#define {P}_{name} {value}" for name, value in _adapt_layout()),
-        f"/* the last step's tree into out[8 * {P}_N_MAX], rows parent, depth, prob, a_leader, a_pred, v_leader,",
-        " * radar_gap, p_branch; returns the number of nodes */",
+        *(f"#define {P}_{name} {value}" for name, value in _estimator_and_tree_layout()),
+        f"/* the last step's tree into out[{P}_TREE_LEN * {P}_N_MAX], field {P}_TREE_<F> of node i at",
+        f" * out[{P}_TREE_<F> * {P}_N_MAX + i] (the TREE_ macros above); returns the number of nodes */",
         f"int {p}_tree(const void *workspace, double *out);",
         "", "#endif", "",
     ]
@@ -490,7 +490,7 @@ def build_target(config: SdhlConfig, target_name: str, out: Path | None = None, 
     # the layout check: the header's indices, status codes, declarations and workspace size against the step's own
     ins, info, status = _layout()
     checks = "".join(f"_Static_assert({p.upper()}_{n} == {n}, \"{p}.h: {n} differs from the step\");\n"
-                     for n, _ in (*ins, *info, *status, *_adapt_layout()))
+                     for n, _ in (*ins, *info, *status, *_estimator_and_tree_layout()))
     check = work / "layout_check.c"
     check.write_text(f'#include "{p}_step.c"\n#include "{p}.h"\n{checks}'
                      f'_Static_assert(sizeof(ws_t) == {p.upper()}_WORKSPACE_BYTES, "{p}.h: workspace size");\n')
