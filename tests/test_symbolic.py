@@ -198,3 +198,46 @@ def test_the_build_digest_covers_the_symbolic_source(tmp_path, monkeypatch):
     assert gen.build_digest() != before
     monkeypatch.undo()
     gen.build_digest.cache_clear()
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_the_calibration_propagates_the_symbolic_model(model):
+    """`sdhl calibrate --model` fits the model the controller compiles: its vectorised moment propagation (mean
+    and the Jacobian of the recursion, written by hand for speed) equals an extended-Kalman prediction built on
+    the symbolic source's mean and its CasADi Jacobian."""
+    import casadi as ca
+
+    from hil_sim.calib_family import HORIZON, Starts, predict
+
+    config = _config(model)
+    v = config.vehicle
+    rng = np.random.default_rng(11)
+    n, K = 300, 4
+    p = np.array([22.0, 0.6, 9.0, 1.5, 0.4, 0.3 if model != "paper" else 0.0, 2.0])
+    st = Starts(v=rng.uniform(0.5, 30, n), s=rng.uniform(5, 80, n), a=rng.uniform(-2, 2, n),
+                v_hv=rng.uniform(0, 30, n), V=np.zeros((HORIZON, n)), S=np.zeros((HORIZON, n)),
+                pair_index=np.zeros(n, dtype=int), n_total=n)
+    names = {"paper": ("v0", "beta", "s_c", "alpha", "sigma0"), "fvdm": ("v0", "beta", "s_c", "alpha", "lam", "sigma0"),
+             "ou_fvdm": DRIVER_PARAMS}[model]
+    got = predict(model, {k: np.array([p[DRIVER_PARAMS.index(k)]]) for k in names}, st, K, v.dt)
+
+    f = symbolic.leader_moments(config)
+    P, X = ca.SX.sym("p", 7), ca.SX.sym("x", 4)
+    mean = f(P, X)[0]
+    if model == "paper":  # the calibration clips the OVM's mean where the tree's branch values lie
+        mean = ca.fmin(ca.fmax(mean, v.a_min), v.a_max)
+    g = ca.Function("g", [P, X], [mean, ca.jacobian(mean, X)])
+    for i in range(0, n, 7):
+        x = np.array([st.v[i], st.s[i], st.a[i], st.v_hv[i]])
+        cov = np.zeros((3, 3))
+        for k in range(K):
+            m, J = (np.array(ca.DM(o)).ravel() for o in g(p, x))
+            dv, ds, da = J[0], J[1], J[2]
+            F = np.array([[1.0 + v.dt * dv, v.dt * ds, v.dt * da], [-v.dt, 1.0, 0.0], [dv, ds, da]])
+            gn = np.array([v.dt, 0.0, 1.0])
+            cov = F @ cov @ F.T + p[4] ** 2 * v.dt * max(x[0], 0.0) * np.outer(gn, gn)
+            x = np.array([max(x[0] + v.dt * m[0], 0.0), x[1] + v.dt * (x[3] - x[0]), m[0], x[3]])
+            assert got.mv[k, 0, i] == pytest.approx(x[0], rel=1e-12, abs=1e-12)
+            assert got.ms[k, 0, i] == pytest.approx(x[1], rel=1e-12, abs=1e-12)
+            assert [got.pvv[k, 0, i], got.pss[k, 0, i], got.pvs[k, 0, i]] == pytest.approx(
+                [cov[0, 0], cov[1, 1], cov[0, 1]], rel=1e-9, abs=1e-14)
