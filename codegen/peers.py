@@ -106,8 +106,9 @@ def slack_form(config: SdhlConfig, state: ControllerInput) -> SlackQP:
     off = np.full(m, ABSENT_OFFSET)
     Gg = np.zeros((m, N))
     t = qp.tree
+    weight = qp.weights()
     for i in range(1, t.n if m else 0):
-        cost[i - 1] = config.hinge_weight * t.prob[i]
+        cost[i - 1] = config.hinge_weight * weight[i]
         off[i - 1] = qp.free[i][GAP_ERR_PRED] - config.weights.e
         Gg[i - 1, :D] = qp.G[i][GAP_ERR_PRED, :D]
     return SlackQP(H, g, cost, Gg, off, *config.vehicle.command_bounds(state.v), D)

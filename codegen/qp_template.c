@@ -6,7 +6,9 @@
 
 /* ---------------------------------------------------------------- aggregates, condensing, hinge rows */
 
-/* Per-depth aggregates, constants, and the hinge rows of the nodes whose gap error depends on U.
+/* Per-depth aggregates, constants, and the hinge rows of the nodes whose gap error depends on U. A node's weight
+ * pi is its realisation probability (eq. 16), or with PER_DEPTH its probability divided by its depth's summed
+ * probability (weights.node_weight "per_depth").
  *
  * A hinge row M pi_i max(f_i(3) + h_d.U - e, 0) depends on node i only through (depth, offset f_i(3) - e), so rows
  * that agree in both are one row with the summed weight -- the same function of U, with fewer slacks. Siblings
@@ -23,8 +25,13 @@ void aggregate(ws_t *w) {
     w->const_hinge = 0.0;
     w->g_eta = 0.0;
     for (d = 0; d <= N_H; ++d) w->last_row_at[d] = -1;
+    if (PER_DEPTH) {
+        /* each depth counts as a whole: a node's weight is its probability within its depth */
+        for (d = 0; d <= N_H; ++d) w->depth_mass[d] = 0.0;
+        for (i = 0; i < w->n_nodes; ++i) w->depth_mass[w->depth[i]] += w->prob[i];
+    }
     for (i = 0; i < w->n_nodes; ++i) {
-        double pi = w->prob[i];
+        double pi = PER_DEPTH ? w->prob[i] / w->depth_mass[w->depth[i]] : w->prob[i];
         d = w->depth[i];
         w->row_of_parent[i] = -1;
         if (w->n_children[i] > 0) w->PNL[d] += pi;

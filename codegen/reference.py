@@ -145,9 +145,20 @@ class NodeQP:
             X[i] = model.A @ X[p] + model.B * U[t.depth[p]] + model.C @ np.array([t.a_leader[i], t.a_pred[i]])
         return X
 
+    def weights(self) -> np.ndarray:
+        """Each node's weight in the cost: its probability pi (eq. 16), or with ``weights.node_weight`` "per_depth"
+        pi divided by the summed probability of the nodes at its depth."""
+        pi = np.array(self.tree.prob, dtype=float)
+        if self.config.weights.node_weight == "probability":
+            return pi
+        depth = np.array(self.tree.depth)
+        mass = {d: pi[depth == d].sum() for d in set(self.tree.depth)}
+        return np.array([p / mass[d] for p, d in zip(pi, depth)])
+
     def objective(self, U: np.ndarray) -> float:
         """Eq. 16 at U: sum pi x'Qx over non-root nodes + sum pi R u^2 over non-leaf nodes + M sum pi hinge."""
         cfg, t = self.config, self.tree
+        w = self.weights()
         U = np.concatenate([np.asarray(U, float), np.zeros(cfg.tree.horizon - len(U))])
         X = self.states(U)
         Q = np.diag(cfg.weights.Q)
@@ -158,13 +169,13 @@ class NodeQP:
         cvar = cfg.weights.risk == "cvar"
         for i in range(t.n):
             if i > 0:
-                J += t.prob[i] * X[i] @ Q @ X[i]
+                J += w[i] * X[i] @ Q @ X[i]
                 if not cvar:
-                    J += cfg.hinge_weight * t.prob[i] * max(X[i, GAP_ERR_PRED] - cfg.weights.e, 0.0)
+                    J += cfg.hinge_weight * w[i] * max(X[i, GAP_ERR_PRED] - cfg.weights.e, 0.0)
             if has_child[i]:
-                J += t.prob[i] * cfg.weights.R * U[t.depth[i]] ** 2
+                J += w[i] * cfg.weights.R * U[t.depth[i]] ** 2
         if cvar and cfg.hinge_weight > 0:
-            pi = np.array(t.prob[1:])
+            pi = w[1:]
             J += cfg.hinge_weight * pi.sum() * cvar_of(X[1:, GAP_ERR_PRED] - cfg.weights.e, pi / pi.sum(),
                                                        cfg.weights.cvar_alpha)
         return float(J)
@@ -177,14 +188,15 @@ class NodeQP:
         H = np.zeros((N, N))
         g = np.zeros(N)
         const = 0.0
+        w = self.weights()
         for i in range(1, t.n):
-            Gi, fi, pi = self.G[i], self.free[i], t.prob[i]
+            Gi, fi, pi = self.G[i], self.free[i], w[i]
             H += 2.0 * pi * Gi.T @ Q @ Gi
             g += 2.0 * pi * Gi.T @ Q @ fi
             const += pi * fi @ Q @ fi
         for i in range(t.n):
             if i in t.parent:
-                H[t.depth[i], t.depth[i]] += 2.0 * t.prob[i] * cfg.weights.R
+                H[t.depth[i], t.depth[i]] += 2.0 * w[i] * cfg.weights.R
         return H, g, float(const)
 
 
@@ -243,8 +255,9 @@ def solve_reference(qp: NodeQP, tol: float = 1e-11) -> ReferenceSolution:
     P = np.zeros((nv, nv))
     P[:D, :D] = H
     scale = 1.0 / (1.0 - cfg.weights.cvar_alpha) if ne else 1.0
-    q = np.concatenate([g, [cfg.hinge_weight * sum(t.prob[i] for i in nodes)] * ne,
-                        [cfg.hinge_weight * t.prob[i] * scale for i in nodes]])
+    w = qp.weights()
+    q = np.concatenate([g, [cfg.hinge_weight * sum(w[i] for i in nodes)] * ne,
+                        [cfg.hinge_weight * w[i] * scale for i in nodes]])
     rows, rhs = [], []
     # t_i >= G_i[gap] U + f_i[gap] - e (- eta)  ->  G_i[gap] U (- eta) - t_i <= e - f_i[gap]
     for j, i in enumerate(nodes):

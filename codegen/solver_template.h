@@ -55,6 +55,9 @@
 #define NCAND (1 + M_INT * NMAX)
 #define PRED_STEPS $pred_steps /* the leader prediction's horizon in steps (INFO_PRED_*) */
 #define BASELINE $baseline      /* 1: single deterministic branch, no hinge (HL-CACC) */
+/* node weights of the cost: 0 the realisation probability pi (eq. 16); 1 pi over its depth's summed probability,
+ * so that every depth the tree reaches weighs as much as a complete one (weights.node_weight "per_depth") */
+#define PER_DEPTH $per_depth
 
 static const SDHL_SHARED double DT = $dt;
 static const SDHL_SHARED double AMIN = $a_min;
@@ -126,6 +129,7 @@ typedef struct {
     double cand_prob[NCAND], cand_p[NCAND];
     /* per-depth aggregates: P[d-1] = sum pi at depth d, PNL[d] = non-leaf mass at depth d, F[d-1] = sum pi f */
     double P[N_H], PNL[N_H], F[N_H * NX], const_quad, const_hinge;
+    double depth_mass[N_H + 1]; /* PER_DEPTH: the summed probability of the nodes at each depth */
     /* condensed QP */
     double H[N_H * N_H], g[N_H], g_eta; /* g_eta = M P, the linear cost of eta (CVaR) */
     int nh, n_u, n_v; /* n_v = n_u inputs + RISK_CVAR */

@@ -121,6 +121,10 @@ class DriverModel:
 
 
 RISKS = ("hinge", "cvar")
+# The node weights of the cost: "probability", each node's realisation probability (the paper's eq. 16), or
+# "per_depth", that probability divided by the summed probability of its depth, so that a best-first tree whose
+# deep levels hold little mass still weighs every stage of the horizon as a whole.
+NODE_WEIGHTS = ("probability", "per_depth")
 
 
 @dataclass(frozen=True)
@@ -135,6 +139,7 @@ class Weights:
     # the gap shortfall x(3) - e over the tree's nodes, weighted M times their summed probability
     risk: str = "hinge"
     cvar_alpha: float = 0.9
+    node_weight: str = "probability"  # one of NODE_WEIGHTS
 
     def __post_init__(self) -> None:
         if len(self.Q) != 5:
@@ -146,6 +151,9 @@ class Weights:
         finite_number("weights.e", self.e)
         if finite_number("weights.M", self.M) < 0:
             raise ConfigError("weights.M", f"must be >= 0, got {self.M}")
+        if self.node_weight not in NODE_WEIGHTS:
+            raise ConfigError("weights.node_weight",
+                              f"must be one of {', '.join(NODE_WEIGHTS)}, got {self.node_weight!r}")
         if self.risk not in RISKS:
             raise ConfigError("weights.risk", f"must be one of {', '.join(RISKS)}, got {self.risk!r}")
         # at alpha = 0 CVaR is the mean, linear in eta below the smallest loss: eta would have no optimum
@@ -300,6 +308,7 @@ class SdhlConfig:
             "M": self.hinge_weight,
             "risk": w.risk,
             "cvar_alpha": w.cvar_alpha,
+            "node_weight": w.node_weight,
             "a_min": v.a_min,
             "a_max": v.a_max,
             "limits": v.limits,
@@ -368,9 +377,9 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
     weights = data.get("weights", {})
     if not isinstance(weights, Mapping):
         raise ConfigError("weights", "must be a JSON object of cost weights")
-    unknown = sorted(set(weights) - {"Q", "R", "e", "M"})
+    unknown = sorted(set(weights) - {"Q", "R", "e", "M", "node_weight"})
     if unknown:
-        raise ConfigError(f"weights.{unknown[0]}", "unknown field; valid fields: Q, R, e, M")
+        raise ConfigError(f"weights.{unknown[0]}", "unknown field; valid fields: Q, R, e, M, node_weight")
     risk = {**{k: (tuple(v) if k == "Q" and isinstance(v, list) else v) for k, v in weights.items()},
             **{k: data[k] for k in ("risk", "cvar_alpha") if k in data}}
     if risk:

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from codegen.model import GAP_ERR_PRED
 from codegen.reference import PROB_FLOOR, build_tree, node_qp, solve_reference
-from sdhl_runtime.config import SdhlConfig, Vehicle, TreeSpec
+from sdhl_runtime.config import SdhlConfig, TreeSpec, Vehicle, spec_hash
 from sdhl_runtime.driver_model import branch_distribution, discretise
 from sdhl_runtime.state import ControllerInput
 
@@ -497,3 +497,48 @@ def test_iso15622_limits_bound_the_plan_by_speed_and_match_the_reference():
         ref = solve_reference(node_qp(config, s))
         assert abs(r.u0 - ref.U[0]) <= 1e-6 and r.objective == pytest.approx(ref.objective, rel=1e-8)
     assert at_bound >= 20
+
+
+@pytest.mark.parametrize("driver, risk", [("paper", "hinge"), ("calibrated", "hinge"), ("calibrated", "cvar")])
+def test_per_depth_node_weights_match_the_reference_and_weigh_every_depth(driver, risk):
+    """weights.node_weight "per_depth": every node's weight is its probability within its depth. The compiled
+    step against the node-by-node reference (Clarabel, on the reference's own weights, which sum to 1 at every
+    depth the tree reaches) and the DAQP backup."""
+    from sdhl_runtime.config import load_driver_params
+
+    base = load_driver_params(driver)
+    config = dataclasses.replace(base, weights=dataclasses.replace(base.weights, node_weight="per_depth", risk=risk))
+    ctrl, capped = controller(config), controller(config)
+    capped.set_ipm_iter_cap(2)
+    thin = 0
+    for s in [KINK_STATE, *STATES[:40], *_kink_sweep(20, seed=5)]:
+        r = ctrl.step(s)
+        assert r.ok and r.kkt_residual <= 1e-8, (r.status, s)
+        qp = node_qp(config, s)
+        ref = solve_reference(qp)
+        assert abs(r.u0 - ref.U[0]) <= 1e-6, (s, r.u0, ref.U[0])
+        assert r.objective == pytest.approx(ref.objective, rel=1e-8)
+        b = capped.step(s)
+        assert b.ok and b.solver == "daqp" and abs(b.u0 - r.u0) <= 1e-6
+        w = qp.weights()
+        depth = np.array(qp.tree.depth)
+        for d in range(1, qp.tree.max_depth + 1):
+            assert w[depth == d].sum() == pytest.approx(1.0, abs=1e-12)
+        thin += int(np.array(qp.tree.prob)[depth == qp.tree.max_depth].sum() < 0.5)
+    if driver == "calibrated":
+        assert thin >= 10  # states whose deepest level holds under half the mass: there the weights differ
+
+
+def test_node_weight_is_checked_and_read_from_a_params_file(tmp_path):
+    import json
+
+    from sdhl_runtime.config import Weights, load_driver_params
+    from sdhl_runtime.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="weights.node_weight"):
+        Weights(node_weight="uniform")
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps({"driver": {}, "weights": {"node_weight": "per_depth"}}))
+    config = load_driver_params(path)
+    assert config.weights.node_weight == "per_depth" and config.params_json()["node_weight"] == "per_depth"
+    assert spec_hash(config) != spec_hash(SdhlConfig())
