@@ -156,6 +156,9 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
         counts[Path(p.source).name] = counts.get(Path(p.source).name, 0) + 1
     summary = {
         "driver": driver_json,
+        # ... and its Gauss-Hermite tree holds little mass at depth: every depth weighs as a whole in the cost, or
+        # the second half of the horizon hardly counts and the plan brakes late (docs/safety.md, node weights)
+        "weights": {"node_weight": "per_depth"},
         "provenance": {
             "command": "sdhl calibrate " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["calibrate"] else
                                                     sys.argv[1:]),
