@@ -3,11 +3,21 @@ lagged follower dynamics, scenarios and the paper's measures of effectiveness.
 
 The world knows nothing about the controller; followers are commanded through CAN frames (SIL) or a callable.
 Importing this package loads numpy only (no matplotlib, no scipy).
+
+Sub-packages by job (the old flat names ``hil_sim.<module>`` stay: each is an alias of the moved module):
+
+- ``traffic``: profiles, vehicles, world, metrics -- the traffic and its measures of effectiveness;
+- ``harness``: sil, faults, plant, state_stream -- the closed loop over CAN, fault injection, the HIL plant;
+- ``campaigns``: evaluate, hard, eval_replay, replay, eval_stats, adaptation, corpus, faults campaign -- many runs;
+- ``reports``: report, calib_plots -- markdown and figures;
+- ``calib``: calib_data, calib_sim, calibration, calib_family -- fitting the driver model;
+- ``jobs``: the atomic writer, the progress bar and the process pool every campaign shares.
 """
 
 from __future__ import annotations
 
-from .profiles import (
+from . import profiles, vehicles, world  # noqa: F401  (the old module names stay importable attributes)
+from .traffic.profiles import (
     PAPER_GRID,
     BrakingProfile,
     OscillationProfile,
@@ -17,8 +27,8 @@ from .profiles import (
     Scenario,
     paper_scenarios,
 )
-from .vehicles import Follower, HumanLeader, ovm_equilibrium_gap, ovm_max_speed
-from .world import (
+from .traffic.vehicles import Follower, HumanLeader, ovm_equilibrium_gap, ovm_max_speed
+from .traffic.world import (
     TRAJECTORY_COLUMNS,
     Collision,
     FollowerSensors,

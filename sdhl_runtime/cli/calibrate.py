@@ -89,7 +89,7 @@ def _summary_lines(out: dict[str, Any]) -> list[str]:
 
 
 def _family_lines(out: dict[str, Any]) -> list[str]:
-    from hil_sim.calib_family import summary_rows
+    from hil_sim.calib.calib_family import summary_rows
 
     cv = out["family"]["cross_validation"]
     models = list(cv)
@@ -126,8 +126,8 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
     import datetime
     import sys
 
-    from hil_sim.calib_data import load_pairs, parse_pair_ids
-    from hil_sim.calib_family import FAMILY, FLOOR, FamilySettings, choose_model, compare_family, driver_of
+    from hil_sim.calib.calib_data import load_pairs, parse_pair_ids
+    from hil_sim.calib.calib_family import FAMILY, FLOOR, FamilySettings, choose_model, compare_family, driver_of
 
     if args.model == "all":
         models = FAMILY
@@ -148,7 +148,7 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
     driver_json = {f: getattr(driver, f) for f in ("model", "v0", "beta", "s_c", "alpha", "lam", "tau_r", "sigma0",
                                                    "intervals")}
     driver_json.update(branching="gauss_hermite", branches=3)
-    from hil_sim.calib_family import summary_rows
+    from hil_sim.calib.calib_family import summary_rows
 
     family = result.to_json()
     counts: dict[str, int] = {}
@@ -180,7 +180,7 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
         "family": family,
     }
     if plot_dir is not None:
-        from hil_sim.calib_plots import write_family_plot
+        from hil_sim.reports.calib_plots import write_family_plot
 
         summary["provenance"]["plots"] = [str(write_family_plot(result, plot_dir))]
     return _write_params(args, out_dir, summary, _family_lines)
@@ -188,8 +188,8 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
 
 def run(args: argparse.Namespace) -> int:
     # Imported here so that `sdhl solve` and friends never pay for scipy.optimize / matplotlib.
-    from hil_sim.calib_data import load_pairs, parse_pair_ids
-    from hil_sim.calibration import CalibrationSettings, calibrate
+    from hil_sim.calib.calib_data import load_pairs, parse_pair_ids
+    from hil_sim.calib.calibration import CalibrationSettings, calibrate
 
     if args.workers < 1:
         raise ConfigError("--workers", f"must be >= 1, got {args.workers}")
@@ -209,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
     result = calibrate(pairs, settings, data_paths=args.data)
     summary = result.to_json()
     if plot_dir is not None:
-        from hil_sim.calib_plots import write_plots
+        from hil_sim.reports.calib_plots import write_plots
 
         summary["fit"]["plots"] = [str(p) for p in write_plots(result, plot_dir)]
     return _write_params(args, out_dir, summary, _summary_lines)

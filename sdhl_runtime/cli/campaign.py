@@ -1,7 +1,7 @@
 """``sdhl campaign``: every fault schedule x Case 1 and Case 2 x seeds x both controllers, in the SIL.
 
 ``--faults DIR`` takes every ``*.toml`` / ``*.json`` schedule in DIR (docs/faults.md); without it the built-in set
-of ``hil_sim.faults.builtin_schedules()`` runs (one schedule per fault class, and the clean reference ``none``;
+of ``hil_sim.harness.faults.builtin_schedules()`` runs (one schedule per fault class, and the clean reference ``none``;
 docs/faults/ holds the same as files). Runs go to a process pool (``--workers``, default 2); a progress bar goes
 to stderr. The summary (stdout, ``campaign.json`` and ``campaign.md`` in ``--out``; JSON on stdout with ``--json``)
 has, per schedule, case and controller: collisions, minimum gap, time in each mode, detection of each fault and
@@ -66,7 +66,7 @@ def _int_list(text: str, field: str, allowed: tuple[int, ...] | None = None) -> 
 
 
 def _jobs(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[Any]]:
-    from hil_sim.faults import builtin_schedules, load_schedules
+    from hil_sim.harness.faults import builtin_schedules, load_schedules
 
     schedules = load_schedules(args.faults) if args.faults is not None else builtin_schedules()
     if args.only:
@@ -113,9 +113,9 @@ def _jobs(args: argparse.Namespace) -> tuple[list[dict[str, Any]], list[Any]]:
 
 def run_job(job: dict[str, Any]) -> dict[str, Any]:
     """One campaign run (in a worker process): the SIL with the job's schedule, summarised. Never raises."""
-    from hil_sim.faults import schedule_from_mapping
-    from hil_sim.profiles import Scenario
-    from hil_sim.sil import SilOptions, SilRun
+    from hil_sim.harness.faults import schedule_from_mapping
+    from hil_sim.traffic.profiles import Scenario
+    from hil_sim.harness.sil import SilOptions, SilRun
     from sdhl_runtime.config import SdhlConfig
 
     t0 = time.perf_counter()

@@ -21,8 +21,8 @@ from .common import add_adapt, add_build_dir, add_driver_params, add_json, confi
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    from hil_sim.evaluate import DEFAULT_SEEDS, DEFAULT_TREE_SIZES, DEFAULT_WORKERS, GRIDS
-    from hil_sim.replay import DEFAULT_HUMAN_WINDOW
+    from hil_sim.campaigns.evaluate import DEFAULT_SEEDS, DEFAULT_TREE_SIZES, DEFAULT_WORKERS, GRIDS
+    from hil_sim.campaigns.replay import DEFAULT_HUMAN_WINDOW
 
     p = sub.add_parser("evaluate", help="the paper's grid (or real-data replays) for SDHL and the baseline: "
                                         "metrics.json, report.md, figures")
@@ -83,9 +83,9 @@ def _sizes(text: str) -> list[int]:
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    from hil_sim.profiles import DEFAULT_SETTLE
+    from hil_sim.traffic.profiles import DEFAULT_SETTLE
 
-    from hil_sim.evaluate import DEFAULT_SEEDS
+    from hil_sim.campaigns.evaluate import DEFAULT_SEEDS
 
     if args.seeds is None:
         args.seeds = 1 if args.grid == "human" else DEFAULT_SEEDS
@@ -98,7 +98,7 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.splice is not None and args.grid != "human":
         raise ConfigError("--splice", "only the human grid takes --splice")
     if args.splice is not None:  # its syntax before any data is read
-        from hil_sim.replay import parse_splices
+        from hil_sim.campaigns.replay import parse_splices
 
         parse_splices(args.splice)
     if args.adapt == "both" and args.grid != "human":
@@ -113,7 +113,7 @@ def _check_args(args: argparse.Namespace) -> None:
     if not args.connect_timeout > 0:
         raise ConfigError("--connect-timeout", f"must be > 0, got {args.connect_timeout}")
     if args.scheduler is not None:
-        from hil_sim.evaluate import check_scheduler_address
+        from hil_sim.campaigns.evaluate import check_scheduler_address
 
         check_scheduler_address(args.scheduler)
 
@@ -121,19 +121,19 @@ def _check_args(args: argparse.Namespace) -> None:
 def _human_files(paths: list[Path] | None) -> list[Path]:
     """``--data`` for the human grid: files as given; a folder gives its human-follower files (the ZalaZone
     followers drove on ACC)."""
-    from hil_sim.eval_replay import data_files
+    from hil_sim.campaigns.eval_replay import data_files
 
     return data_files(paths, names=("ngsim_i80_precise_pairs.csv", "openacc_astazero_human_pairs.csv"))
 
 
 def _cells(args: argparse.Namespace) -> list[Any]:
-    from hil_sim import evaluate as ev
+    from hil_sim.campaigns import evaluate as ev
 
     if args.grid == "human":
-        from hil_sim.calib_data import parse_pair_ids
-        from hil_sim.replay import load_human_windows
+        from hil_sim.calib.calib_data import parse_pair_ids
+        from hil_sim.campaigns.replay import load_human_windows
 
-        from hil_sim.profiles import DEFAULT_SETTLE
+        from hil_sim.traffic.profiles import DEFAULT_SETTLE
 
         files = _human_files(args.data)
         windows = []
@@ -141,18 +141,18 @@ def _cells(args: argparse.Namespace) -> list[Any]:
             windows = load_human_windows(files, None if args.pairs is None else parse_pair_ids(args.pairs),
                                          args.window)
         if args.splice is not None:
-            from hil_sim.replay import load_spliced_windows, parse_splices
+            from hil_sim.campaigns.replay import load_spliced_windows, parse_splices
 
             windows += load_spliced_windows(files, parse_splices(args.splice), args.splice_at, args.window)
         if args.duration is not None:  # the cell's window is what is replayed
             windows = [w.truncated(args.duration - DEFAULT_SETTLE) for w in windows]
         return ev.human_cells(windows)
     if args.grid == "hard":
-        from hil_sim.hard import hard_cells
+        from hil_sim.campaigns.hard import hard_cells
 
         return hard_cells()
     if args.grid == "replay":
-        from hil_sim.eval_replay import load_traces
+        from hil_sim.campaigns.eval_replay import load_traces
 
         return ev.replay_cells(load_traces(args.data))
     return ev.paper_cells()
@@ -171,7 +171,7 @@ def _solver_dir(config: Any, build_dir: Path) -> Path:
 def _ensure_solvers(config: Any, build_dir: Path, allow_generate: bool) -> list[dict[str, str]]:
     """Both solvers, rebuilt when missing or stale. (``sil._ensure_solver`` checks only that the library exists,
     which lets a library of another spec through to the workers, where every run would fail.)"""
-    from hil_sim.evaluate import ensure_solver
+    from hil_sim.campaigns.evaluate import ensure_solver
 
     from ..config import spec_hash
 
@@ -186,8 +186,8 @@ def _ensure_solvers(config: Any, build_dir: Path, allow_generate: bool) -> list[
 def _compute_time(args: argparse.Namespace, config: Any, build_dir: Path, records: dict[str, Any],
                   specs: list[Any]) -> dict[str, Any] | None:
     """A measurement over the tree cell's recorded states (cached in OUT), when there is no ``--profile``."""
-    from hil_sim import evaluate as ev
-    from hil_sim.evaluate import inputs_from_series, measure_compute_time
+    from hil_sim.campaigns import evaluate as ev
+    from hil_sim.campaigns.evaluate import inputs_from_series, measure_compute_time
 
     from ..config import spec_hash
 
@@ -254,7 +254,7 @@ def _code_version() -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil_sim import evaluate as ev
+    from hil_sim.campaigns import evaluate as ev
 
     _check_args(args)
     writable_dir(args.out)
@@ -271,8 +271,8 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
     it, are reused), then the paired comparison: ``adaptation.json``, ``adaptation.md``, ``fig_adaptation.png``."""
     import shutil
 
-    from hil_sim import adaptation
-    from hil_sim import evaluate as ev
+    from hil_sim.campaigns import adaptation
+    from hil_sim.campaigns import evaluate as ev
 
     outs = {mode: args.out / f"adapt-{mode}" for mode in ("off", "on")}
     code = _campaign(args, config.with_adapt(False), cells, outs["off"], emit=not args.json)
@@ -315,8 +315,8 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
 
 def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path, emit: bool = True) -> int:
     """One campaign into ``out``; ``emit``: print its summary (--adapt both prints one of its own instead)."""
-    from hil_sim import evaluate as ev
-    from hil_sim.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
+    from hil_sim.campaigns import evaluate as ev
+    from hil_sim.reports.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
 
     writable_dir(out)
     profile = ev.load_profile(args.profile) if args.profile is not None else None
@@ -364,7 +364,7 @@ def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path
     if outcome.records and not outcome.interrupted:  # an interrupted campaign is left quickly: no figures
         details = ev.details(specs, outcome.records)
         if args.grid == "hard":
-            from hil_sim.hard import write_hard_report
+            from hil_sim.campaigns.hard import write_hard_report
 
             written = write_hard_report(doc, out)
         else:
@@ -382,7 +382,7 @@ def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path
         "solver_failures": {c: v["solver_failures"] for c, v in doc["checks"].items()},
     }
     if args.grid == "hard":
-        from hil_sim.hard import summary as hard_summary
+        from hil_sim.campaigns.hard import summary as hard_summary
 
         summary["hard"] = hard_summary(doc)
     if not emit:

@@ -62,7 +62,7 @@ def _scenario_args(args: argparse.Namespace) -> argparse.Namespace:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil_sim.plant import Plant, PlantOptions
+    from hil_sim.harness.plant import Plant, PlantOptions
 
     from .sil import _profile
 

@@ -2,8 +2,8 @@
 
 What is measured, and how:
 
-* The states: :func:`hil_sim.state_stream.record_stream` runs a Case 1 and a Case 2 scenario closed loop with the
-  compiled step (at ``--stream-nodes``, default the paper's 50) and records every follower's input, so the
+* The states: :func:`hil_sim.harness.state_stream.record_stream` runs a Case 1 and a Case 2 scenario closed loop with
+  the compiled step (at ``--stream-nodes``, default the paper's 50) and records every follower's input, so the
   replay sees the active sets, tree shapes and predecessor plans of real use. It is recorded once per run and
   replayed through every tree size.
 * The step: ``Controller.step`` timed from Python with ``perf_counter_ns`` around the call, ``--repeat`` passes
@@ -546,7 +546,7 @@ def _machine(report_cflags: Any) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from codegen.generate import build
-    from hil_sim.state_stream import DEFAULT_SETTLE, default_scenarios, record_stream
+    from hil_sim.harness.state_stream import DEFAULT_SETTLE, default_scenarios, record_stream
     from tqdm import tqdm
 
     writable_dir(args.build_dir, "--build-dir")

@@ -50,10 +50,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _profile(args: argparse.Namespace) -> Any:
-    from hil_sim.profiles import Scenario
+    from hil_sim.traffic.profiles import Scenario
 
     if args.replay is not None:
-        from hil_sim.replay import replay_profile
+        from hil_sim.campaigns.replay import replay_profile
 
         if not args.data:
             raise ConfigError("--data", "--replay needs --data CSV")
@@ -90,11 +90,11 @@ def _progress(enabled: bool, label: str):  # type: ignore[no-untyped-def]
 
 
 def run_one(args: argparse.Namespace, controller: str, out: Path) -> dict[str, Any]:
-    from hil_sim.sil import SilOptions, SilRun
+    from hil_sim.harness.sil import SilOptions, SilRun
 
     faults = None
     if getattr(args, "faults", None) is not None:
-        from hil_sim.faults import load_schedule
+        from hil_sim.harness.faults import load_schedule
 
         faults = load_schedule(args.faults)
     config = config_from_args(args, controller=controller)
