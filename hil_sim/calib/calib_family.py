@@ -25,7 +25,6 @@ over pairs (every pair scored once by the fit on the other folds).
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,6 +39,7 @@ from scipy.stats import norm
 from sdhl_runtime.config import MODELS, DriverModel
 from sdhl_runtime.errors import ConfigError
 
+from ..jobs import progress_bar
 from .calib_data import Pair
 
 FLOOR = "const_accel"
@@ -390,8 +390,6 @@ def _label(source: str) -> str:
 def compare_family(pairs: Sequence[Pair], settings: FamilySettings) -> FamilyResult:
     """Fit each model of ``settings.models`` on all pairs and score it by K-fold cross-validation over pairs
     (stratified by file): every start is predicted by the fit that did not see its pair."""
-    from tqdm import tqdm
-
     t0 = time.perf_counter()
     if not pairs:
         raise ConfigError("--data", "no pairs to calibrate on")
@@ -408,8 +406,8 @@ def compare_family(pairs: Sequence[Pair], settings: FamilySettings) -> FamilyRes
     cv: dict[str, dict[str, Any]] = {}
     held: dict[str, list[dict[str, float]]] = {}
     total = sum(len(STARTS[m]) for m in settings.models) * (k + 1) * settings.maxiter
-    bar = tqdm(total=total, desc="model family (fits x L-BFGS-B iterations)", file=sys.stderr,
-               disable=not settings.progress, dynamic_ncols=True)
+    bar = progress_bar(total, "model family (fits x L-BFGS-B iterations)", enabled=settings.progress,
+                       dynamic_ncols=True)
     for kind in settings.models:
         bar.set_postfix(model=kind, refresh=True)
         fold_fits = []

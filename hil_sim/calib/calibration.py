@@ -38,7 +38,6 @@ from __future__ import annotations
 import inspect
 import math
 import multiprocessing
-import sys
 import time
 import zlib
 from collections import OrderedDict
@@ -54,6 +53,7 @@ from sdhl_runtime.config import DriverModel
 from sdhl_runtime.driver_model import acceleration_std, mean_acceleration, one_step_loglik
 from sdhl_runtime.errors import ConfigError
 
+from ..jobs import progress_bar
 from .calib_data import OneStepSamples, Pair, one_step_samples
 from .calib_sim import TrajectoryBatch
 
@@ -287,9 +287,7 @@ class Objective:
 
 
 def _bar(total: int, desc: str, enabled: bool):  # type: ignore[no-untyped-def]
-    from tqdm import tqdm
-
-    return tqdm(total=total, desc=desc, file=sys.stderr, disable=not enabled, leave=True, dynamic_ncols=True)
+    return progress_bar(total, desc, enabled=enabled, leave=True, dynamic_ncols=True)
 
 
 def _de_kwargs(seed: int) -> dict[str, Any]:

@@ -57,6 +57,7 @@ from sdhl_runtime.driver_model import interval_edges
 from sdhl_runtime.errors import PROJECT_ERRORS, ConfigError, SdhlError, exit_status
 from sdhl_runtime.state import MAX_ABS_ACCEL, MAX_GAP, MAX_SPEED, ControllerInput
 
+from ..jobs import ProcessPool, atomic_open, progress_bar
 from ..harness.state_stream import PLAN_LENGTH, run_closed_loop, run_world
 
 FORMAT_VERSION = 1
@@ -170,12 +171,11 @@ class Corpus:
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         path = out / "corpus.npz"
-        tmp = out / "corpus.tmp.npz"
-        np.savez_compressed(tmp, **{f"f_{k}": v for k, v in self.fields.items()}, plan=self.plan,
-                            n_plan=self.n_plan, source=self.source, origin=self.origin,
-                            sources=np.array(self.sources), origins=np.array(self.origins),
-                            format_version=np.array(FORMAT_VERSION))
-        tmp.replace(path)
+        with atomic_open(path, "wb") as fh:  # a file object: numpy appends no ``.npz`` to the temporary name
+            np.savez_compressed(fh, **{f"f_{k}": v for k, v in self.fields.items()}, plan=self.plan,
+                                n_plan=self.n_plan, source=self.source, origin=self.origin,
+                                sources=np.array(self.sources), origins=np.array(self.origins),
+                                format_version=np.array(FORMAT_VERSION))
         (out / "manifest.json").write_text(json.dumps(self.manifest, indent=2, sort_keys=False) + "\n")
         return path
 
@@ -705,23 +705,18 @@ def build_corpus(spec: CorpusSpec | None = None, *, build_dir: Path = DEFAULT_BU
     notes: list[str] = []
     jobs = _stream_jobs(spec, build_dir, data_dir, notes)
     blocks: list[_Block | None] = [None] * len(jobs)
-    from tqdm import tqdm
-
-    with tqdm(total=sum(j["weight"] for j in jobs), unit="state", unit_scale=True, desc="corpus: closed loop",
-              disable=not progress, file=sys.stderr, mininterval=1.0) as bar:
+    with progress_bar(sum(j["weight"] for j in jobs), "corpus: closed loop", enabled=progress, unit="state",
+                      unit_scale=True, mininterval=1.0) as bar:
         if workers <= 1:
             for i, job in enumerate(jobs):
                 blocks[i] = _run_job(job)
                 bar.update(job["weight"])
         else:
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-            from multiprocessing import get_context
-
             # heaviest first, so that the last long record does not run alone at the end
             order = sorted(range(len(jobs)), key=lambda i: -jobs[i]["weight"])
-            with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+            with ProcessPool(workers) as pool:
                 futures = {pool.submit(_run_job, jobs[i]): i for i in order}
-                for fut in as_completed(futures):
+                for fut in pool.as_completed(futures):
                     i = futures[fut]
                     blocks[i] = fut.result()
                     bar.update(jobs[i]["weight"])
@@ -878,8 +873,6 @@ class SolverRun:
 def run_solver(corpus: Corpus, idx: np.ndarray, config: SdhlConfig, build_dir: Path, progress: bool = True,
                controller: Any = None) -> SolverRun:
     """The compiled step of ``config`` over the states ``idx`` (``controller`` overrides the loaded one)."""
-    from tqdm import tqdm
-
     if controller is None:
         from sdhl_runtime.solver import Controller
 
@@ -897,8 +890,8 @@ def run_solver(corpus: Corpus, idx: np.ndarray, config: SdhlConfig, build_dir: P
     has_kkt = has_solver = False
     step = controller.step
     t0 = time.perf_counter()
-    for j, s in enumerate(tqdm(corpus.states(idx), total=n, unit="state", unit_scale=True, mininterval=1.0,
-                               desc=f"check: {config.solver_name}", disable=not progress, file=sys.stderr)):
+    for j, s in enumerate(progress_bar(n, f"check: {config.solver_name}", enabled=progress,
+                                       iterable=corpus.states(idx), unit="state", unit_scale=True, mininterval=1.0)):
         r = step(s)
         status.append(r.status)
         iters[j] = r.iterations
@@ -995,8 +988,6 @@ class ReferenceCheck:
 
 def reference_check(corpus: Corpus, run: SolverRun, idx: np.ndarray, progress: bool = True) -> ReferenceCheck:
     """The compiled solutions of ``run`` at ``idx`` against Clarabel on the reference QP."""
-    from tqdm import tqdm
-
     from codegen.reference import node_qp, solve_reference
 
     pos = np.searchsorted(run.idx, idx)
@@ -1008,8 +999,8 @@ def reference_check(corpus: Corpus, run: SolverRun, idx: np.ndarray, progress: b
     ref_status: list[str] = []
     ok = np.array([run.status[p] == "ok" for p in pos], dtype=bool)
     t0 = time.perf_counter()
-    for j, s in enumerate(tqdm(corpus.states(idx), total=n, unit="state", mininterval=1.0, desc="check: Clarabel",
-                               disable=not progress, file=sys.stderr)):
+    for j, s in enumerate(progress_bar(n, "check: Clarabel", enabled=progress, iterable=corpus.states(idx),
+                                       unit="state", mininterval=1.0)):
         qp = node_qp(run.config, s)
         ref = solve_reference(qp)
         ref_status.append(ref.status)

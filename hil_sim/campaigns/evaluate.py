@@ -25,13 +25,10 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import multiprocessing
 import os
-import signal
-import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures import Future
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,6 +41,7 @@ from sdhl_runtime.config import SdhlConfig, spec_hash
 from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import ControllerInput
 
+from ..jobs import ProcessPool, progress_bar, write_json_atomic
 from .eval_stats import mean_ci, paired_difference, pooled_relative_change
 from ..traffic.metrics import PREDICTION_HORIZON_S, binned_scores, gaussian_scores, gaussian_terms
 from ..traffic.profiles import DEFAULT_SETTLE, PAPER_GRID, PiecewiseAccelProfile, ReplayProfile, Scenario
@@ -612,60 +610,27 @@ class RunStore:
         return record
 
     def save(self, record: dict[str, Any]) -> Path:
-        final = self.dir / f"{record['id']}.json"
-        tmp = self.dir / f".{record['id']}.{os.getpid()}.tmp"
-        with tmp.open("w") as fh:
-            json.dump(record, fh, allow_nan=False, separators=(",", ":"))
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-        return final
+        return write_json_atomic(self.dir / f"{record['id']}.json", record, fsync=True,
+                                 dumps=lambda r: json.dumps(r, allow_nan=False, separators=(",", ":")))
 
 
 # -- executors ---------------------------------------------------------------------------------------------------
 
 
-def _worker_init() -> None:
-    # Ctrl-C reaches the whole process group; the coordinator decides, so workers finish the run they hold.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-class LocalPool:
-    """``ProcessPoolExecutor`` with ``spawn``ed workers (no fork of a process that may run threads)."""
+class LocalPool(ProcessPool):
+    """The shared spawn pool (:class:`hil_sim.jobs.ProcessPool`), running :func:`execute_run`."""
 
     kind = "local"
-
-    def __init__(self, workers: int) -> None:
-        self.workers = workers
-        self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_worker_init)
 
     def describe(self) -> str:
         return f"local process pool, {self.workers} workers"
 
-    def submit(self, spec: RunSpec, settings: Settings) -> Future:
-        return self._pool.submit(execute_run, spec, settings)
+    def submit(self, spec: RunSpec, settings: Settings) -> Future:  # type: ignore[override]
+        return super().submit(execute_run, spec, settings)
 
-    def as_completed(self, futures: Iterable[Any]) -> Iterable[Any]:
-        pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
-            yield from done
-
-    def stop(self, futures: Iterable[Any]) -> list[Any]:
+    def stop(self, futures: Iterable[Any], announce: str | None = "sdhl evaluate") -> list[Any]:
         """Cancel what has not started; wait for the runs in flight (a second Ctrl-C abandons them)."""
-        running = [f for f in futures if not f.cancel()]
-        if running:
-            print(f"sdhl evaluate: finishing {len(running)} run(s) in flight (Ctrl-C again to abandon them)",
-                  file=sys.stderr)
-            try:
-                wait(running)
-            except KeyboardInterrupt:
-                pass
-        return [f for f in running if f.done() and not f.cancelled()]
-
-    def close(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        return super().stop(futures, announce)
 
 
 class DaskPool:
@@ -757,8 +722,6 @@ def run_campaign(
     progress: bool = True,
 ) -> CampaignOutcome:
     """Run every spec that has no valid record in ``store``; save each record as it arrives."""
-    from tqdm import tqdm
-
     outcome = CampaignOutcome(records={}, executor=pool.describe())
     todo: list[RunSpec] = []
     for spec in specs:
@@ -768,8 +731,8 @@ def run_campaign(
         else:
             outcome.records[spec.id] = record
     outcome.reused = len(outcome.records)
-    bar = tqdm(total=len(specs), initial=outcome.reused, desc="evaluate", unit="run", file=sys.stderr,
-               disable=not progress, smoothing=0.05, dynamic_ncols=True, mininterval=1.0)
+    bar = progress_bar(len(specs), "evaluate", enabled=progress, initial=outcome.reused, unit="run",
+                       smoothing=0.05, dynamic_ncols=True, mininterval=1.0)
     t0 = time.perf_counter()
     futures: dict[Any, RunSpec] = {}
 
@@ -1259,9 +1222,3 @@ def document(
         "checks": checks(specs, records),
         "compute_time": compute_time,
     })
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n")
-    os.replace(tmp, path)

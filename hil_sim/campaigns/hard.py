@@ -46,6 +46,7 @@ import numpy as np
 
 from sdhl_runtime.errors import ConfigError
 
+from ..jobs import write_text_atomic
 from .evaluate import Cell
 from ..traffic.profiles import CRUISE_SPEED, PiecewiseAccelProfile
 from ..traffic.vehicles import ovm_equilibrium_gap
@@ -569,10 +570,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 def write_hard_report(doc: dict[str, Any], out: Path) -> dict[str, Any]:
     """``report.md`` of a hard-grid campaign (no figures)."""
     out = Path(out)
-    report = out / "report.md"
-    tmp = out / ".report.md.tmp"
-    tmp.write_text("\n".join(report_lines(doc)) + "\n")
-    tmp.replace(report)
+    report = write_text_atomic(out / "report.md", "\n".join(report_lines(doc)) + "\n")
     return {"report": str(report), "figures": []}
 
 

@@ -66,6 +66,7 @@ from sdhl_runtime.plausibility import PlausibilityLimits
 from sdhl_runtime.runner import LockstepRunner, RealtimeRunner, TimingStats, drain
 from sdhl_runtime.solver import DEFAULT_BUILD_DIR, Controller
 
+from ..jobs import write_json_atomic
 from .faults import FaultInjector, FaultSchedule
 from ..traffic.metrics import fallback_max_jerk, summarize
 from ..traffic.profiles import PiecewiseAccelProfile
@@ -628,9 +629,7 @@ def _describe(error: BaseException, stop_signal: int | None) -> str:
 
 def _write_json(path: Path, obj: Any) -> None:
     """Write ``obj`` as JSON atomically (a reader never sees half a file)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(dumps(obj) + "\n")
-    os.replace(tmp, path)
+    write_json_atomic(path, obj, dumps=dumps)
 
 
 class _SimulatorSteps:

@@ -385,7 +385,7 @@ def slope(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
 # -- peers ---------------------------------------------------------------------------------------------------------
 
 def run_peers(args: argparse.Namespace, configs: dict[int, SdhlConfig], controllers: dict[int, Controller],
-              stream: Any, peer_nodes: Sequence[int], tqdm: Any) -> dict[str, Any]:
+              stream: Any, peer_nodes: Sequence[int], progress_bar: Any) -> dict[str, Any]:
     from codegen.peers import run_peer, slack_form
 
     states = list(stream.subset(args.peer_states))
@@ -396,7 +396,7 @@ def run_peers(args: argparse.Namespace, configs: dict[int, SdhlConfig], controll
     if not args.peers:
         return out
     total = len(peer_nodes) * len(states) * (len(args.peers) + 1)
-    with tqdm(total=total, desc="peers", unit="state", file=sys.stderr, disable=None, leave=False) as bar:
+    with progress_bar(total, "peers", enabled=None, unit="state", leave=False) as bar:
         for n in peer_nodes:
             config, ctrl = configs[n], controllers[n]
             ours = time_steps(ctrl, states, args.peer_repeat)
@@ -547,7 +547,7 @@ def _machine(report_cflags: Any) -> dict[str, Any]:
 def run(args: argparse.Namespace) -> int:
     from codegen.generate import build
     from hil_sim.harness.state_stream import DEFAULT_SETTLE, default_scenarios, record_stream
-    from tqdm import tqdm
+    from hil_sim.jobs import progress_bar
 
     writable_dir(args.build_dir, "--build-dir")
     if args.plot is not None and args.plot.parent and not args.plot.parent.exists():
@@ -584,7 +584,7 @@ def run(args: argparse.Namespace) -> int:
     controllers: dict[int, Controller] = {}
     manifest: dict[str, Any] = {}
     total = len(configs) * args.repeat * len(states)
-    with tqdm(total=total, desc="profile", unit="step", file=sys.stderr, disable=None, leave=False) as bar:
+    with progress_bar(total, "profile", enabled=None, unit="step", leave=False) as bar:
         for n, cfg in configs.items():
             bar.set_postfix_str(f"{n} nodes")
             built = build(cfg, args.build_dir, force=args.force and cfg != stream_cfg)
@@ -597,7 +597,7 @@ def run(args: argparse.Namespace) -> int:
             entry["python_allocations"] = python_allocations(ctrl, states)
             entry["c_allocations"] = c_allocations(built.directory, built.library)
             results.append(entry)
-    peers = run_peers(args, configs, controllers, stream, peer_nodes, tqdm) if peer_nodes else \
+    peers = run_peers(args, configs, controllers, stream, peer_nodes, progress_bar) if peer_nodes else \
         {"names": [], "nodes": [], "states": 0, "results": []}
 
     compiled: dict[str, Any] = {"names": list(args.compiled_peers), "states": 0, "results": []}
@@ -608,8 +608,8 @@ def run(args: argparse.Namespace) -> int:
         compiled["states"] = len(sample)
         compiled["repeat"] = args.peer_repeat
         compiled["nodes"] = compiled_nodes
-        with tqdm(total=len(compiled_nodes) * len(sample), desc="compiled peers", unit="state", file=sys.stderr,
-                  disable=None, leave=False) as bar:
+        with progress_bar(len(compiled_nodes) * len(sample), "compiled peers", enabled=None, unit="state",
+                          leave=False) as bar:
             for n in compiled_nodes:
                 run_c = run_compiled_peers(controllers[n], sample, args.compiled_peers, repeat=args.peer_repeat,
                                            progress=lambda: bar.update(1))

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -75,9 +74,9 @@ def _ensure_solver(config: Any, build_dir: Path, allow_generate: bool) -> None:
 def _progress(enabled: bool, label: str):  # type: ignore[no-untyped-def]
     if not enabled:
         return None, lambda: None
-    from tqdm import tqdm
+    from hil_sim.jobs import progress_bar
 
-    bar = tqdm(total=None, desc=label, unit="step", file=sys.stderr, leave=False)
+    bar = progress_bar(None, label, unit="step", leave=False)
 
     def update(n: int, total: int) -> None:
         if bar.total is None:
@@ -132,41 +131,41 @@ def _fmt(value: Any) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil_sim.jobs import sigterm_as_interrupt
+
     writable_dir(args.out)
 
-    def on_term(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_term)
-    controllers = ("sdhl", "baseline") if args.controller == "both" else (args.controller,)
-    results = {}
-    for c in controllers:
-        out = args.out / c if len(controllers) > 1 else args.out
-        results[c] = run_one(args, c, out)
-        if results[c]["partial"]:
-            break
-    if args.json:
-        print_json(results if len(controllers) > 1 else results[controllers[0]])
-    else:
-        names = list(results)
-        print(f"{'metric':<24}" + "".join(f"{n:>26}" for n in names))
-        rows = list(SUMMARY) + ["safety", "safety_interventions", "safety_min_slack", "peak_decel"]
-        rows += ["deadline_misses", "missed_commands", "rejected_frames", "realtime_factor"]
-        for key in rows:
-            print(f"{key:<24}" + "".join(f"{_fmt(results[n].get(key)):>26}" for n in names))
-        ct = [results[n]["compute_time_us"] for n in names]
-        print(f"{'compute_time_us p50/p99':<24}" + "".join(
-            f"{_fmt(c['median']) + ' / ' + _fmt(c['p99']):>26}" for c in ct))
-        for n in names:
-            for f in results[n].get("faults", []):
-                seen = (f"detected after {f['latency_s']:.1f} s by follower {f['detected_by_follower']} "
-                        f"({f['detected_by']})" if f["detected"] else "not detected")
-                print(f"{n}: fault {f['label']} ({f['kind']}, expect {f['expect']}): onset "
-                      f"{'-' if f['onset'] is None else format(f['onset'], '.1f')} s, {seen}")
-        for n in names:
-            print(f"{n}: {results[n]['files']['trajectories']}, {results[n]['files']['can_log']}")
-    partial = any(r["partial"] for r in results.values())
-    if partial:
-        print("sdhl sil: interrupted; partial results written (metrics.json has \"partial\": true)", file=sys.stderr)
-        return 130
-    return 0
+    with sigterm_as_interrupt():  # kill ends it as Ctrl-C does, with the partial outputs written
+        controllers = ("sdhl", "baseline") if args.controller == "both" else (args.controller,)
+        results = {}
+        for c in controllers:
+            out = args.out / c if len(controllers) > 1 else args.out
+            results[c] = run_one(args, c, out)
+            if results[c]["partial"]:
+                break
+        if args.json:
+            print_json(results if len(controllers) > 1 else results[controllers[0]])
+        else:
+            names = list(results)
+            print(f"{'metric':<24}" + "".join(f"{n:>26}" for n in names))
+            rows = list(SUMMARY) + ["safety", "safety_interventions", "safety_min_slack", "peak_decel"]
+            rows += ["deadline_misses", "missed_commands", "rejected_frames", "realtime_factor"]
+            for key in rows:
+                print(f"{key:<24}" + "".join(f"{_fmt(results[n].get(key)):>26}" for n in names))
+            ct = [results[n]["compute_time_us"] for n in names]
+            print(f"{'compute_time_us p50/p99':<24}" + "".join(
+                f"{_fmt(c['median']) + ' / ' + _fmt(c['p99']):>26}" for c in ct))
+            for n in names:
+                for f in results[n].get("faults", []):
+                    seen = (f"detected after {f['latency_s']:.1f} s by follower {f['detected_by_follower']} "
+                            f"({f['detected_by']})" if f["detected"] else "not detected")
+                    print(f"{n}: fault {f['label']} ({f['kind']}, expect {f['expect']}): onset "
+                          f"{'-' if f['onset'] is None else format(f['onset'], '.1f')} s, {seen}")
+            for n in names:
+                print(f"{n}: {results[n]['files']['trajectories']}, {results[n]['files']['can_log']}")
+        partial = any(r["partial"] for r in results.values())
+        if partial:
+            print("sdhl sil: interrupted; partial results written (metrics.json has \"partial\": true)",
+                  file=sys.stderr)
+            return 130
+        return 0
