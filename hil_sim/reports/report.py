@@ -20,12 +20,17 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..campaigns.evaluate import NEGLIGIBLE_PCT, SCALARS
-from ..traffic.metrics import PS_B, PS_C, PS_W, amplitude_spectrum
+from ..jobs import write_text_atomic
+from ..traffic.metrics import PS_B, PS_C, PS_W, SAFETY_GAP, amplitude_spectrum
+from ..traffic.profiles import CRUISE_SPEED
+
+if TYPE_CHECKING:
+    from sdhl_runtime.config import SdhlConfig
 
 SDHL_COLOR = "#1f77b4"
 BASE_COLOR = "#d62728"
@@ -37,6 +42,16 @@ DPI = 110
 # i5-13500H).
 PAPER_COMPUTE_MS = {50: 3.2, 100: 8.1}
 PAPER_COMPUTE_SLOPE_MS_PER_NODE = 0.079
+PS_HALF_TTC = -PS_B / PS_W  # s, the TTC at which P_s = c/2 (eq. 30 as DESIGN.md corrects it: 2.2 s)
+
+
+def _config(config: SdhlConfig | None) -> SdhlConfig:
+    """The campaign's configuration; None: the paper defaults (what the prose quoted before it was passed)."""
+    if config is not None:
+        return config
+    from sdhl_runtime.config import SdhlConfig
+
+    return SdhlConfig()
 
 
 def _plt() -> Any:
@@ -208,8 +223,8 @@ def fig_trajectories(series: dict[str, dict[str, Any]], title: str, settle: floa
         axes[0, j].set_title(f"{'SDHL' if ctrl == 'sdhl' else 'baseline HL-CACC'}")
         for ax in axes[:, j]:
             ax.axvspan(0, settle, color="0.9", zorder=-1)
-        axes[3, j].axhline(2.2, color="k", lw=0.8, ls=":")
-        axes[3, j].text(0.3, 2.5, "TTC = 2.2 s: P_s = 0.5", fontsize=7)
+        axes[3, j].axhline(PS_HALF_TTC, color="k", lw=0.8, ls=":")
+        axes[3, j].text(0.3, PS_HALF_TTC + 0.3, f"TTC = {PS_HALF_TTC:g} s: P_s = {PS_C / 2:g}", fontsize=7)
         axes[3, j].set_yscale("log")
         axes[3, j].set_ylim(1.0, TTC_CAP * 1.5)
         axes[3, j].legend(loc="lower right", fontsize=7)
@@ -350,7 +365,8 @@ def fig_spectra(details: dict[tuple[str, str], dict[str, Any]], cells: list[dict
     return _save(fig, path)
 
 
-def fig_compute_time(compute: dict[str, Any], sil_times: dict[str, Any], path: Path) -> Path:
+def fig_compute_time(compute: dict[str, Any], sil_times: dict[str, Any], path: Path,
+                     config: SdhlConfig | None = None) -> Path:
     plt = _plt()
     res = compute["results"]
     nodes = np.array([r["nodes"] for r in res], dtype=float)
@@ -369,7 +385,8 @@ def fig_compute_time(compute: dict[str, Any], sil_times: dict[str, Any], path: P
         if t is not None:
             ax.axhline(t / 1e3, color=SDHL_COLOR if ctrl == "sdhl" else BASE_COLOR, lw=0.8, ls=":",
                        label=f"{ctrl}: whole node step in the SIL, median")
-    ax.axhline(100.0, color="0.4", lw=0.8, ls="--", label="control period 100 ms")
+    period_ms = 1e3 * _config(config).vehicle.dt
+    ax.axhline(period_ms, color="0.4", lw=0.8, ls="--", label=f"control period {period_ms:g} ms")
     ax.set_yscale("log")
     ax.set_xlabel("scenario-tree size n_max (nodes)")
     ax.set_ylabel("time per control step (ms)")
@@ -445,9 +462,9 @@ def _verdict_text(h: dict[str, Any]) -> str:
 
 
 def write_report(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]], out: Path,
-                 notes: Sequence[str] = (), figures: bool = True) -> dict[str, Any]:
+                 notes: Sequence[str] = (), figures: bool = True, config: SdhlConfig | None = None) -> dict[str, Any]:
     """Write ``report.md`` and (unless ``figures`` is False) the figures into ``out``; returns ``{"report": path,
-    "figures": [paths]}``."""
+    "figures": [paths]}``. ``config``: the campaign's (for the prose's control period and budget; None: paper)."""
     out = Path(out)
     cells = _cells(doc)
     sil_times = {}
@@ -455,17 +472,15 @@ def write_report(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, A
         vals = [r["metrics"].get("compute_time_us", {}).get("median") for r in doc["runs"] if r["controller"] == ctrl]
         vals = [v for v in vals if v is not None]
         sil_times[ctrl] = float(np.median(vals)) if vals else None
-    drawn = draw_figures(doc, details, out, cells, sil_times) if figures else []
+    drawn = draw_figures(doc, details, out, cells, sil_times, config) if figures else []
     lines = _report_lines(doc, cells, sil_times, drawn, notes)
-    report = out / "report.md"
-    tmp = out / ".report.md.tmp"
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(report)
+    report = write_text_atomic(out / "report.md", "\n".join(lines) + "\n")
     return {"report": str(report), "figures": [str(f) for f in drawn]}
 
 
 def draw_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]], out: Path,
-                 cells: list[dict[str, Any]], sil_times: dict[str, Any]) -> list[Path]:
+                 cells: list[dict[str, Any]], sil_times: dict[str, Any],
+                 config: SdhlConfig | None = None) -> list[Path]:
     camp = doc["campaign"]
     settle = float(camp["settle"])
     figures: list[Path] = []
@@ -489,14 +504,16 @@ def draw_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, A
         if any((c["cell"], "sdhl") in details for c in sub):
             figures.append(fig_spectra(details, sub, settle, gtitle.split(":")[0], out / f"fig_spectra_{name}.png"))
     figures.append(fig_grid_bars(doc, [("min_ps.min", "")], "minimum P_s",
-                                 "Minimum perceived safety P_s (lower of F1, F2)", out / "fig_min_ps.png", hline=0.5,
-                                 hline_label="P_s = 0.5 (TTC = 2.2 s)"))
+                                 "Minimum perceived safety P_s (lower of F1, F2)", out / "fig_min_ps.png",
+                                 hline=PS_C / 2,
+                                 hline_label=f"P_s = {PS_C / 2:g} (TTC = {PS_HALF_TTC:g} s)"))
     figures.append(fig_grid_bars(doc, [("max_inverse_ttc.max", "")], "peak 1/TTC (1/s)",
-                                 "Peak closing rate over gap, 1/TTC (higher of F1, F2; 1/2.2 s ↔ P_s = 0.5)",
-                                 out / "fig_inverse_ttc.png", hline=1 / 2.2, hline_label="1/TTC = 1/2.2 s"))
+                                 f"Peak closing rate over gap, 1/TTC (higher of F1, F2; 1/{PS_HALF_TTC:g} s ↔ "
+                                 f"P_s = {PS_C / 2:g})", out / "fig_inverse_ttc.png", hline=1 / PS_HALF_TTC,
+                                 hline_label=f"1/TTC = 1/{PS_HALF_TTC:g} s"))
     figures.append(fig_grid_bars(doc, [("min_gap.f1", "F1"), ("min_gap.f2", "F2")], "minimum gap (m)",
-                                 "Minimum following distance", out / "fig_min_gap.png", hline=5.0,
-                                 hline_label="safety gap 5 m"))
+                                 "Minimum following distance", out / "fig_min_gap.png", hline=SAFETY_GAP,
+                                 hline_label=f"safety gap {SAFETY_GAP:g} m"))
     figures.append(fig_grid_bars(doc, [("oscillation_transfer", "")], "O_t", "Oscillation transfer O_t = range F2 / F1",
                                  out / "fig_ot.png", hline=1.0, hline_label="O_t = 1"))
     figures.append(fig_grid_bars(doc, [("string_stability_gain", "")], "peak |A2/A1|",
@@ -504,7 +521,7 @@ def draw_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, A
                                  out / "fig_string_gain.png", hline=1.0, hline_label="gain 1"))
     compute = doc.get("compute_time")
     if compute and compute.get("results"):
-        figures.append(fig_compute_time(compute, sil_times, out / "fig_compute_time.png"))
+        figures.append(fig_compute_time(compute, sil_times, out / "fig_compute_time.png", config))
     if doc["headline"]:
         figures.append(fig_headline(doc, out / "fig_headline.png"))
 
@@ -635,6 +652,8 @@ def _human_lines(doc: dict[str, Any]) -> list[str]:
 
 def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: dict[str, Any],
                   figures: list[Path], notes: Sequence[str]) -> list[str]:
+    from ..harness.sil import SilOptions  # its default per-step budget, which the runs were checked against
+
     camp = doc["campaign"]
     chk = doc["checks"]
     L: list[str] = []
@@ -702,7 +721,7 @@ def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: d
     row("runs with spectral gain F2/F1 > 1",
         lambda c: f"{c['runs_string_gain_above_1']} of {c['runs_with_string_gain']}")
     row("mode changes (SDHL → ACC/STOP)", lambda c: f"{c['mode_changes']}")
-    row("deadline misses (10 ms budget) / missed commands",
+    row(f"deadline misses ({SilOptions.budget_ms:g} ms budget) / missed commands",
         lambda c: f"{c['deadline_misses']} / {c['missed_commands']}")
     L.append("")
     for ctrl, c in chk.items():
@@ -807,9 +826,13 @@ def human_notes(doc: dict[str, Any]) -> list[str]:
     return lines
 
 
-def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]] | None = None) -> list[str]:
+def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, Any]] | None = None,
+                config: SdhlConfig | None = None) -> list[str]:
     """Where SDHL is weaker than the paper says, and why our figures can differ from the paper's: written from the
-    campaign's own numbers, so the text stays true when they change."""
+    campaign's own numbers and its ``config`` (None: the paper defaults), so the text stays true when they
+    change."""
+    cfg = _config(config)
+    veh, w, drv, tree = cfg.vehicle, cfg.weights, cfg.driver, cfg.tree
     chk = doc["checks"]
     camp = doc["campaign"]
     settle = float(camp["settle"])
@@ -824,9 +847,10 @@ def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, An
         lines.append(
             f"- **Minimum following distance.** SDHL's mean minimum gap is below the baseline's in {len(worse)} of "
             f"{len(gaps)} cells (largest drop {d_worst:+.2f} m, {c_worst['label']}); its lowest over all runs is "
-            f"{_fmt(s_chk.get('min_gap_min'))} m, never near the 5 m safety gap. The SMPC brakes and accelerates "
-            "less (see the acceleration ranges) and so uses the gap as the buffer: its hinge penalises only gap "
-            "errors beyond e = 2 m, i.e. gaps below 13 m, and the quadratic gap weight is traded against the "
+            f"{_fmt(s_chk.get('min_gap_min'))} m, never near the {SAFETY_GAP:g} m safety gap. The SMPC brakes and "
+            "accelerates less (see the acceleration ranges) and so uses the gap as the buffer: its hinge penalises "
+            f"only gap errors beyond e = {w.e:g} m, i.e. gaps below {veh.desired_gap - w.e:g} m, and the quadratic "
+            "gap weight is traded against the "
             "probability-weighted input cost. The paper's +5.49 % is not reproduced; with these weights we would "
             "not expect it.")
     inv = _cell_means(doc, "max_inverse_ttc.max")
@@ -835,7 +859,7 @@ def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, An
         lines.append(
             f"- **Closing speed.** The peak 1/TTC is higher for SDHL in {higher} of {len(inv)} cells, consistent "
             "with its smaller accelerations (the relative speed to the predecessor builds longer before it is "
-            "cancelled). Every TTC stays far above the P_s = 0.5 level of 2.2 s (next section).")
+            f"cancelled). Every TTC stays far above the P_s = {PS_C / 2:g} level of {PS_HALF_TTC:g} s (next section).")
     s_chk = chk.get("sdhl")
     if s_chk and s_chk.get("runs_with_ot"):
         ots = _cell_means(doc, "oscillation_transfer")
@@ -866,14 +890,17 @@ def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, An
     if ps:
         worst = min(p for _, p in ps)
         ttc = -PS_B + math.log(worst / (PS_C - worst)) / PS_W if 0.0 < worst < PS_C else math.inf
+        exponent = f"{PS_HALF_TTC:g} − TTC" if PS_W == 1 else f"{PS_W:g}·({PS_HALF_TTC:g} − TTC)"
+        ps_formula = f"{PS_C:g}/(1 + e^({exponent}))"
+        ps_saturated = PS_HALF_TTC + math.log(PS_C / 1e-3 - 1.0) / PS_W  # c - P_s = 1e-3 from here on
         lines.append(
             f"- **P_s is saturated here.** The lowest minimum P_s over every run of both controllers is "
-            f"{_fmt(worst, 6)} (TTC ≈ {_fmt(ttc)} s); P_s = 1/(1 + e^(2.2 − TTC)) is within 1e-3 of 1 for any "
-            "TTC above 9 s, so the minimum and the time-mean P_s hardly move and their relative changes are near 0 "
-            "whatever the controller does. The paper's +22.12 % needs baseline minima well below 1, i.e. TTCs of a "
-            "few seconds: its followers closed in much faster than ours do (its initial gaps, actuator lag or "
-            "baseline tuning must differ; none is given). The peak 1/TTC (fig_inverse_ttc.png) carries the same "
-            "information without the saturation.")
+            f"{_fmt(worst, 6)} (TTC ≈ {_fmt(ttc)} s); P_s = {ps_formula} is within 1e-3 of {PS_C:g} "
+            f"for any TTC above {ps_saturated:.0f} s, so the minimum and the time-mean P_s hardly move and their "
+            "relative changes are near 0 whatever the controller does. The paper's +22.12 % needs baseline minima "
+            "well below 1, i.e. TTCs of a few seconds: its followers closed in much faster than ours do (its "
+            "initial gaps, actuator lag or baseline tuning must differ; none is given). The peak 1/TTC "
+            "(fig_inverse_ttc.png) carries the same information without the saturation.")
     noise = _settle_noise(details or {}, settle)
     noise_text = ""
     if "sdhl" in noise and "baseline" in noise:
@@ -896,19 +923,22 @@ def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, An
     if depths:
         dmin = min(d for _, d, _ in depths)
         dmax = max(d for _, d, _ in depths)
-        depth_text = (f"the per-cell mean of the median depth is {dmin:.1f}-{dmax:.1f} of the 10-step horizon, "
+        depth_text = (f"the per-cell mean of the median depth is {dmin:.1f}-{dmax:.1f} of the {tree.horizon}-step "
+                      "horizon, "
                       f"lowest minimum {chk.get('sdhl', {}).get('tree_depth_min', '–')} (per-cell tables)")
     lines += [
-        "- **The human leader's noise is white in acceleration** (eq. 11-12: σ0·√v·ΔW each 0.1 s step, about "
-        "0.39 m/s² standard deviation at 17 m/s). The baseline holds the *measured* leader acceleration over its "
+        f"- **The human leader's noise is white in acceleration** (eq. 11-12: σ0·√v·ΔW each {veh.dt:g} s step, "
+        f"about {drv.sigma0 * math.sqrt(CRUISE_SPEED * veh.dt):.2f} m/s² standard deviation at {CRUISE_SPEED:g} "
+        "m/s). The baseline holds the *measured* leader acceleration over its "
         "horizon, so it reacts to every noise sample; the SMPC weighs the whole discretised distribution."
         + noise_text + jerk_text + " So part of the acceleration-range and frequency reductions comes from the "
         "leader's noise, not from the background HV's manoeuvre." + reduction_text,
         "- **Choices the paper does not make for us** (documented in the config and profiles): actuator lag "
-        "τ_a = 0.4 s, 7 leader-acceleration intervals (the equilibrium mean is not on an interval edge, so the "
-        f"50-node tree reaches deep: {depth_text}), vehicle length 4.5 m, "
-        f"{settle:g} s of settle at 17 m/s before the manoeuvre, a triangle-wave Case 1 without holds, "
-        "Case 2 holding the low speed to the end, 60 s runs. The magnitudes of every MOE depend on these.",
+        f"τ_a = {veh.tau_a:g} s, {drv.intervals} leader-acceleration intervals (the equilibrium mean is not on an "
+        f"interval edge, so the {tree.n_max}-node tree reaches deep: {depth_text}), vehicle length "
+        f"{veh.vehicle_length:g} m, {settle:g} s of settle at {CRUISE_SPEED:g} m/s before the manoeuvre, a "
+        "triangle-wave Case 1 without holds, Case 2 holding the low speed to the end, "
+        f"{camp.get('duration_desc', '60 s')} runs. The magnitudes of every MOE depend on these.",
         "- **The FFT magnitude scales with 1/n** for narrow-band signals: ours are over the 50 s after the settle "
         "period; only the relative changes compare with the paper.",
         "- **Computation time**: ours is generated C with a structure-exploiting interior-point QP, measured on a "

@@ -11,7 +11,6 @@ import argparse
 import math
 import json
 import os
-import signal
 import sys
 from pathlib import Path
 from typing import Any
@@ -316,6 +315,7 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
 def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path, emit: bool = True) -> int:
     """One campaign into ``out``; ``emit``: print its summary (--adapt both prints one of its own instead)."""
     from hil_sim.campaigns import evaluate as ev
+    from hil_sim.jobs import sigterm_as_interrupt
     from hil_sim.reports.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
 
     writable_dir(out)
@@ -329,15 +329,11 @@ def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path
     store = ev.RunStore(out)
     pool = ev.DaskPool(args.scheduler, args.connect_timeout) if args.scheduler else ev.LocalPool(args.workers)
 
-    def on_term(signum: int, frame: Any) -> None:
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, on_term)
-    try:
-        outcome = ev.run_campaign(specs, settings, store, pool, progress=not args.no_progress)
-    finally:
-        pool.close()
-        signal.signal(signal.SIGTERM, previous)
+    with sigterm_as_interrupt():  # kill ends it as Ctrl-C does: the runs in flight finish, the rest is resumable
+        try:
+            outcome = ev.run_campaign(specs, settings, store, pool, progress=not args.no_progress)
+        finally:
+            pool.close()
 
     invocations = _log_invocation(out, outcome)
     durations = sorted({settings.run_duration(c) for c in cells})
@@ -368,7 +364,7 @@ def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path
 
             written = write_hard_report(doc, out)
         else:
-            written = write_report(doc, details, out, notes=setup_notes(doc, details),
+            written = write_report(doc, details, out, notes=setup_notes(doc, details, config), config=config,
                                    figures=not args.no_figures)
 
     summary = {
