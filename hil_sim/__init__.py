@@ -8,7 +8,8 @@ Sub-packages by job (the old flat names ``hil_sim.<module>`` stay: each is an al
 
 - ``traffic``: profiles, vehicles, world, metrics -- the traffic and its measures of effectiveness;
 - ``harness``: sil, faults, plant, state_stream -- the closed loop over CAN, fault injection, the HIL plant;
-- ``campaigns``: evaluate, hard, eval_replay, replay, eval_stats, adaptation, corpus, faults campaign -- many runs;
+- ``campaigns``: evaluate, hard, eval_replay, replay, eval_stats, adaptation, corpus, fault_campaign -- many
+  runs; run_metrics, the typed keys of a run's scalar metrics;
 - ``reports``: report, calib_plots -- markdown and figures;
 - ``calib``: calib_data, calib_sim, calibration, calib_family -- fitting the driver model;
 - ``jobs``: the atomic writer, the progress bar and the process pool every campaign shares.

@@ -21,6 +21,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .eval_stats import paired_difference
+from .run_metrics import ACCEL_RANGE, MIN_GAP, MIN_TTC, OSCILLATION_TRANSFER, RMS_JERK
 
 AFTER_S = 60.0  # s: the scores "after the first minute" (the estimator's memory is 30 s)
 RECOVERY_S = 60.0  # s: a spliced run has recovered when, from this long after the change on, the adaptive model
@@ -28,12 +29,12 @@ RECOVERY_S = 60.0  # s: a spliced run has recovered when, from this long after t
 COVERAGE90_BAND = (0.85, 0.95)
 CHANNELS = ("v_leader", "radar_gap")
 MOES: tuple[tuple[str, str, str], ...] = (
-    ("min_gap.f1", "min gap, follower 1", "higher"), ("min_gap.f2", "min gap, follower 2", "higher"),
-    ("min_ttc.f1", "min TTC, follower 1", "higher"), ("min_ttc.f2", "min TTC, follower 2", "higher"),
-    ("accel_range.f1", "acceleration range, follower 1", "lower"),
-    ("accel_range.f2", "acceleration range, follower 2", "lower"),
-    ("rms_jerk.f1", "RMS jerk, follower 1", "lower"), ("rms_jerk.f2", "RMS jerk, follower 2", "lower"),
-    ("oscillation_transfer", "oscillation transfer O_t", "lower"),
+    (str(MIN_GAP.f(1)), "min gap, follower 1", "higher"), (str(MIN_GAP.f(2)), "min gap, follower 2", "higher"),
+    (str(MIN_TTC.f(1)), "min TTC, follower 1", "higher"), (str(MIN_TTC.f(2)), "min TTC, follower 2", "higher"),
+    (str(ACCEL_RANGE.f(1)), "acceleration range, follower 1", "lower"),
+    (str(ACCEL_RANGE.f(2)), "acceleration range, follower 2", "lower"),
+    (str(RMS_JERK.f(1)), "RMS jerk, follower 1", "lower"), (str(RMS_JERK.f(2)), "RMS jerk, follower 2", "lower"),
+    (str(OSCILLATION_TRANSFER), "oscillation transfer O_t", "lower"),
 )
 
 

@@ -42,6 +42,22 @@ from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import ControllerInput
 
 from ..jobs import ProcessPool, progress_bar, write_json_atomic
+from .run_metrics import (
+    ACCEL_RANGE,
+    FFT_MEAN_FREQUENCY,
+    FFT_MEAN_MAGNITUDE,
+    MAX_INVERSE_TTC,
+    MEAN_PS,
+    MIN_GAP,
+    MIN_PS,
+    MIN_TTC,
+    OSCILLATION_TRANSFER,
+    RMS_JERK,
+    RUN_SCALARS,
+    STRING_STABILITY_GAIN,
+    RunMetrics,
+)
+from .run_metrics import finite_number as _num
 from .eval_stats import mean_ci, paired_difference, pooled_relative_change
 from ..traffic.metrics import PREDICTION_HORIZON_S, binned_scores, gaussian_scores, gaussian_terms
 from ..traffic.profiles import DEFAULT_SETTLE, PAPER_GRID, PiecewiseAccelProfile, ReplayProfile, Scenario
@@ -767,127 +783,42 @@ def run_campaign(
 
 # -- aggregation -------------------------------------------------------------------------------------------------
 
-# Scalar views of a run's metrics: (key, unit, description). ``.fK`` is follower K; ``.min``/``.max``/``.mean``
-# combine the followers; the others are scalars already.
-SCALARS: tuple[tuple[str, str, str], ...] = (
-    ("accel_range.f1", "m/s²", "acceleration range, follower 1"),
-    ("accel_range.f2", "m/s²", "acceleration range, follower 2"),
-    ("fft_mean_magnitude.f1", "m/s²", "mean FFT magnitude of acceleration, follower 1"),
-    ("fft_mean_magnitude.f2", "m/s²", "mean FFT magnitude of acceleration, follower 2"),
-    ("fft_mean_magnitude.mean", "m/s²", "mean FFT magnitude, mean of the followers"),
-    ("fft_mean_frequency.f1", "Hz", "magnitude-weighted mean frequency, follower 1"),
-    ("fft_mean_frequency.f2", "Hz", "magnitude-weighted mean frequency, follower 2"),
-    ("fft_mean_frequency.mean", "Hz", "magnitude-weighted mean frequency, mean of the followers"),
-    ("min_ps.f1", "", "minimum P_s, follower 1"),
-    ("min_ps.f2", "", "minimum P_s, follower 2"),
-    ("min_ps.min", "", "minimum P_s, lower of the followers"),
-    ("mean_ps.mean", "", "time-mean P_s, mean of the followers"),
-    ("max_inverse_ttc.max", "1/s", "peak 1/TTC, higher of the followers"),
-    ("min_ttc.f1", "s", "minimum TTC, follower 1 (runs whose gap never closed left out)"),
-    ("min_ttc.f2", "s", "minimum TTC, follower 2 (runs whose gap never closed left out)"),
-    ("min_ttc.min", "s", "minimum TTC, lower of the followers (a follower whose gap never closed does not count)"),
-    ("solver_failures.total", "", "steps whose compiled solve failed, both followers"),
-    ("min_gap.f1", "m", "minimum following distance, follower 1"),
-    ("min_gap.f2", "m", "minimum following distance, follower 2"),
-    ("min_gap.min", "m", "minimum following distance, lower of the followers"),
-    ("oscillation_transfer", "", "O_t = accel range follower 2 / follower 1"),
-    ("string_stability_gain", "", "peak |A2(f)/A1(f)| (Welch H1)"),
-    ("rms_jerk.f1", "m/s³", "RMS jerk, follower 1"),
-    ("rms_jerk.f2", "m/s³", "RMS jerk, follower 2"),
-    ("time_below_safety_gap.total", "s", "time with a gap below the safety gap, both followers"),
-    ("collisions.total", "", "follower contacts over the whole run"),
-    ("compute_time_us.median", "µs", "node step time (Python node + compiled step), median"),
-    ("compute_time_us.p99", "µs", "node step time, 99th percentile"),
-    ("tree_depth.median", "steps", "scenario-tree depth, median over steps"),
-    ("deadline_misses", "", "steps over the compute budget"),
-    ("prediction.rmse_1s.v_leader", "m/s", "leader speed 1 s ahead: RMSE of the tree's mean"),
-    ("prediction.rmse_1s.radar_gap", "m", "leader radar gap 1 s ahead: RMSE of the tree's mean"),
-    ("prediction.nll_1s.v_leader", "nats", "leader speed 1 s ahead: mean NLL (SDHL)"),
-    ("prediction.nll_1s.radar_gap", "nats", "leader radar gap 1 s ahead: mean NLL (SDHL)"),
-    ("prediction.coverage90_1s.v_leader", "", "leader speed 1 s ahead: inside the central 90 % (SDHL)"),
-    ("prediction.coverage90_1s.radar_gap", "", "leader radar gap 1 s ahead: inside the central 90 % (SDHL)"),
-)
+# Scalar views of a run's metrics: (key, unit, description), the JSON form of the typed table
+# :data:`hil_sim.campaigns.run_metrics.RUN_SCALARS`. ``.fK`` is follower K; ``.min``/``.max``/``.mean`` combine the
+# followers; the others are scalars already.
+SCALARS: tuple[tuple[str, str, str], ...] = tuple((str(s.key), s.unit, s.description) for s in RUN_SCALARS)
 SCALAR_KEYS = tuple(k for k, _, _ in SCALARS)
 
 
-def _num(x: Any) -> float | None:
-    if x is None or isinstance(x, bool):
-        return None
-    try:
-        v = float(x)
-    except (TypeError, ValueError):
-        return None
-    return v if math.isfinite(v) else None
-
-
 def scalars(metrics: dict[str, Any]) -> dict[str, float | None]:
-    """The :data:`SCALARS` of one run's metrics (None where a value is missing or not finite)."""
-    out: dict[str, float | None] = {}
-    for key in SCALAR_KEYS:
-        name, _, part = key.partition(".")
-        if name == "prediction":  # nested: prediction.<score>.<variable>
-            score, _, var = part.partition(".")
-            out[key] = _num(((metrics.get("prediction") or {}).get(score) or {}).get(var))
-            continue
-        if name == "oscillation_transfer":
-            ot = metrics.get("oscillation_transfer") or []
-            out[key] = _num(ot[0]) if ot else None
-            continue
-        if name == "string_stability_gain":
-            out[key] = _num((metrics.get("string_stability") or {}).get("peak_gain"))
-            continue
-        if name == "collisions":
-            out[key] = _num(metrics.get("follower_collisions_whole_run"))
-            continue
-        if key == "min_ttc.min":  # a missing TTC is an infinite one: it cannot be the minimum
-            ttcs = [v for v in map(_num, metrics.get("min_ttc") or []) if v is not None]
-            out[key] = min(ttcs) if ttcs else None
-            continue
-        value = metrics.get(name)
-        if isinstance(value, dict):
-            out[key] = _num(value.get(part))
-        elif isinstance(value, list):
-            if part.startswith("f") and part[1:].isdigit():
-                k = int(part[1:])
-                out[key] = _num(value[k - 1]) if k <= len(value) else None
-            else:
-                nums = [_num(v) for v in value]
-                if not nums or any(v is None for v in nums):
-                    # a follower's missing value (an infinite 1/TTC at contact, say) may be the min or max
-                    out[key] = None
-                    continue
-                finite = [v for v in nums if v is not None]
-                fn = {"min": min, "max": max, "mean": lambda v: sum(v) / len(v), "total": sum}[part]
-                out[key] = float(fn(finite))  # type: ignore[operator]
-        else:
-            out[key] = _num(value)
-    return out
+    """The :data:`SCALARS` of one run's metrics (None where a value is missing or not finite), by JSON key."""
+    return RunMetrics.of(metrics).as_dict()
 
 
 # The paper's headline figures (DESIGN.md, "What the paper reports") and our metric for each.
 # ``paper_pct`` is the paper's change of that same metric (SDHL vs baseline); None where the paper's aggregate is
 # not defined well enough to put on our scale, but ``better`` still says which direction is a gain.
 HEADLINE: tuple[dict[str, Any], ...] = (
-    {"key": "accel_range.f1", "label": "Acceleration range, follower 1", "paper": "−58.82 %", "paper_pct": -58.82,
+    {"key": str(ACCEL_RANGE.f(1)), "label": "Acceleration range, follower 1", "paper": "−58.82 %", "paper_pct": -58.82,
      "better": "lower"},
-    {"key": "accel_range.f2", "label": "Acceleration range, follower 2", "paper": "−49.68 %", "paper_pct": -49.68,
+    {"key": str(ACCEL_RANGE.f(2)), "label": "Acceleration range, follower 2", "paper": "−49.68 %", "paper_pct": -49.68,
      "better": "lower"},
-    {"key": "fft_mean_magnitude.mean", "label": "Oscillation magnitude (mean FFT magnitude)", "paper": "−53.30 %",
+    {"key": str(FFT_MEAN_MAGNITUDE.mean), "label": "Oscillation magnitude (mean FFT magnitude)", "paper": "−53.30 %",
      "paper_pct": -53.30, "better": "lower"},
-    {"key": "fft_mean_frequency.mean", "label": "Oscillation frequency (magnitude-weighted)", "paper": "−66.55 %",
+    {"key": str(FFT_MEAN_FREQUENCY.mean), "label": "Oscillation frequency (magnitude-weighted)", "paper": "−66.55 %",
      "paper_pct": -66.55, "better": "lower"},
-    {"key": "min_ps.min", "label": "Minimum P_s", "paper": "+22.12 %", "paper_pct": 22.12, "better": "higher"},
-    {"key": "min_gap.min", "label": "Minimum following distance", "paper": "+5.49 %", "paper_pct": 5.49,
+    {"key": str(MIN_PS.min), "label": "Minimum P_s", "paper": "+22.12 %", "paper_pct": 22.12, "better": "higher"},
+    {"key": str(MIN_GAP.min), "label": "Minimum following distance", "paper": "+5.49 %", "paper_pct": 5.49,
      "better": "higher"},
-    {"key": "mean_ps.mean", "label": "Perceived safety (our proxy: time-mean P_s)", "paper": "+19.17 %",
+    {"key": str(MEAN_PS.mean), "label": "Perceived safety (our proxy: time-mean P_s)", "paper": "+19.17 %",
      "paper_pct": 19.17, "better": "higher"},
-    {"key": "max_inverse_ttc.max", "label": "Actual safety (our proxy: peak 1/TTC, a drop is a gain)",
+    {"key": str(MAX_INVERSE_TTC.max), "label": "Actual safety (our proxy: peak 1/TTC, a drop is a gain)",
      "paper": "+7.76 % safety", "paper_pct": None, "better": "lower"},
-    {"key": "oscillation_transfer", "label": "Oscillation transfer O_t (paper: < 1 in every case)",
+    {"key": str(OSCILLATION_TRANSFER), "label": "Oscillation transfer O_t (paper: < 1 in every case)",
      "paper": "< 1", "paper_pct": None, "better": "lower"},
-    {"key": "rms_jerk.f1", "label": "RMS jerk, follower 1 (ours; not in the paper)", "paper": "–",
+    {"key": str(RMS_JERK.f(1)), "label": "RMS jerk, follower 1 (ours; not in the paper)", "paper": "–",
      "paper_pct": None, "better": "lower"},
-    {"key": "string_stability_gain", "label": "Peak spectral gain F2/F1 (ours; not in the paper)", "paper": "–",
+    {"key": str(STRING_STABILITY_GAIN), "label": "Peak spectral gain F2/F1 (ours; not in the paper)", "paper": "–",
      "paper_pct": None, "better": "lower"},
 )
 
@@ -896,15 +827,15 @@ HEADLINE: tuple[dict[str, Any], ...] = (
 HUMAN_HEADLINE: tuple[dict[str, Any], ...] = tuple(
     {"key": key, "label": label, "paper": "–", "paper_pct": None, "better": better}
     for key, label, better in (
-        ("min_gap.f1", "Minimum gap, follower 1", "higher"),
-        ("min_gap.f2", "Minimum gap, follower 2", "higher"),
-        ("min_ttc.f1", "Minimum TTC, follower 1", "higher"),
-        ("min_ttc.f2", "Minimum TTC, follower 2", "higher"),
-        ("accel_range.f1", "Acceleration range, follower 1", "lower"),
-        ("accel_range.f2", "Acceleration range, follower 2", "lower"),
-        ("rms_jerk.f1", "RMS jerk, follower 1", "lower"),
-        ("rms_jerk.f2", "RMS jerk, follower 2", "lower"),
-        ("oscillation_transfer", "Oscillation transfer O_t", "lower"),
+        (str(MIN_GAP.f(1)), "Minimum gap, follower 1", "higher"),
+        (str(MIN_GAP.f(2)), "Minimum gap, follower 2", "higher"),
+        (str(MIN_TTC.f(1)), "Minimum TTC, follower 1", "higher"),
+        (str(MIN_TTC.f(2)), "Minimum TTC, follower 2", "higher"),
+        (str(ACCEL_RANGE.f(1)), "Acceleration range, follower 1", "lower"),
+        (str(ACCEL_RANGE.f(2)), "Acceleration range, follower 2", "lower"),
+        (str(RMS_JERK.f(1)), "RMS jerk, follower 1", "lower"),
+        (str(RMS_JERK.f(2)), "RMS jerk, follower 2", "lower"),
+        (str(OSCILLATION_TRANSFER), "Oscillation transfer O_t", "lower"),
     ))
 
 
@@ -1044,9 +975,9 @@ def checks(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> dict
         sc = [(s, scalars(r["metrics"])) for s, r in runs]
         collisions = [{"cell": s.cell.id, "seed": s.seed, "t": c["t"], "front": c["front"], "rear": c["rear"]}
                       for s, r in runs for c in r["metrics"].get("collisions_detail", []) if c["rear"] >= 2]
-        min_ps = [(v["min_ps.min"], s) for s, v in sc if v["min_ps.min"] is not None]
+        min_ps = [(v[str(MIN_PS.min)], s) for s, v in sc if v[str(MIN_PS.min)] is not None]
         ot = [(v["oscillation_transfer"], s) for s, v in sc if v["oscillation_transfer"] is not None]
-        gaps = [(v["min_gap.min"], s) for s, v in sc if v["min_gap.min"] is not None]
+        gaps = [(v[str(MIN_GAP.min)], s) for s, v in sc if v[str(MIN_GAP.min)] is not None]
         ss = [v["string_stability_gain"] for _, v in sc if v["string_stability_gain"] is not None]
         worst_ps = min(min_ps, key=lambda x: x[0]) if min_ps else None
         worst_gap = min(gaps, key=lambda x: x[0]) if gaps else None

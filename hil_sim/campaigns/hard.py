@@ -48,6 +48,7 @@ from sdhl_runtime.errors import ConfigError
 
 from ..jobs import write_text_atomic
 from .evaluate import Cell
+from .run_metrics import MIN_TTC
 from ..traffic.profiles import CRUISE_SPEED, PiecewiseAccelProfile
 from ..traffic.vehicles import ovm_equilibrium_gap
 from ..traffic.world import simulated_human
@@ -436,12 +437,12 @@ def paired_min_ttc(doc: dict[str, Any]) -> list[dict[str, Any]]:
     means: dict[tuple[str, str], float | None] = {}
     for e in doc.get("aggregate", []):
         if e.get("case") == "hard" and e.get("controller") in ("sdhl", "baseline"):
-            means[(e["cell"], e["controller"])] = ((e.get("metrics") or {}).get("min_ttc.min") or {}).get("mean")
+            means[(e["cell"], e["controller"])] = ((e.get("metrics") or {}).get(str(MIN_TTC.min)) or {}).get("mean")
     out = []
     for e in doc.get("aggregate", []):
         if e.get("case") != "hard" or e.get("controller") != "sdhl-baseline":
             continue
-        p = (e.get("paired") or {}).get("min_ttc.min") or {}
+        p = (e.get("paired") or {}).get(str(MIN_TTC.min)) or {}
         diff, ci = p.get("mean_diff"), p.get("ci95")
         if diff is None:
             verdict = "no pairs"

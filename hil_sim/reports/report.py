@@ -25,6 +25,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..campaigns.evaluate import NEGLIGIBLE_PCT, SCALARS
+from ..campaigns.run_metrics import (
+    ACCEL_RANGE,
+    COMPUTE_TIME_MEDIAN,
+    FFT_MEAN_FREQUENCY,
+    FFT_MEAN_MAGNITUDE,
+    MAX_INVERSE_TTC,
+    MIN_GAP,
+    MIN_PS,
+    MetricKey,
+    OSCILLATION_TRANSFER,
+    RMS_JERK,
+    STRING_STABILITY_GAIN,
+    TIME_BELOW_SAFETY_GAP,
+    TREE_DEPTH_MEDIAN,
+)
 from ..jobs import write_text_atomic
 from ..traffic.metrics import PS_B, PS_C, PS_W, SAFETY_GAP, amplitude_spectrum
 from ..traffic.profiles import CRUISE_SPEED
@@ -116,12 +131,12 @@ def _agg(doc: dict[str, Any], cell: str, controller: str) -> dict[str, Any] | No
     return None
 
 
-def _stat(doc: dict[str, Any], cell: str, controller: str, key: str) -> tuple[float, float, float]:
+def _stat(doc: dict[str, Any], cell: str, controller: str, key: MetricKey) -> tuple[float, float, float]:
     """(mean, lower error, upper error) for error bars; NaN where missing."""
     e = _agg(doc, cell, controller)
     if e is None:
         return math.nan, 0.0, 0.0
-    m = e["metrics"][key]
+    m = e["metrics"][str(key)]
     if m["mean"] is None:
         return math.nan, 0.0, 0.0
     lo, hi = m["ci95"] if m["ci95"] else (m["mean"], m["mean"])
@@ -296,7 +311,7 @@ def _tree_layout_sorted(parent: Sequence[int], order: Sequence[int]) -> np.ndarr
     return y
 
 
-def fig_grid_bars(doc: dict[str, Any], keys: Sequence[tuple[str, str]], ylabel: str, title: str, path: Path,
+def fig_grid_bars(doc: dict[str, Any], keys: Sequence[tuple[MetricKey, str]], ylabel: str, title: str, path: Path,
                   hline: float | None = None, hline_label: str = "", log: bool = False) -> Path:
     """Bars over the grid cells: for each (key, name) and controller, mean with 95 % CI; one panel per group."""
     plt = _plt()
@@ -418,12 +433,13 @@ def fig_headline(doc: dict[str, Any], path: Path) -> Path:
 
 # -- the report ---------------------------------------------------------------------------------------------------
 
-TABLE_KEYS = ("accel_range.f1", "accel_range.f2", "fft_mean_magnitude.mean", "fft_mean_frequency.mean",
-              "min_ps.min", "max_inverse_ttc.max", "min_gap.min", "oscillation_transfer", "string_stability_gain",
-              "rms_jerk.f1", "time_below_safety_gap.total", "tree_depth.median", "compute_time_us.median")
+TABLE_KEYS = (ACCEL_RANGE.f(1), ACCEL_RANGE.f(2), FFT_MEAN_MAGNITUDE.mean, FFT_MEAN_FREQUENCY.mean,
+              MIN_PS.min, MAX_INVERSE_TTC.max, MIN_GAP.min, OSCILLATION_TRANSFER, STRING_STABILITY_GAIN,
+              RMS_JERK.f(1), TIME_BELOW_SAFETY_GAP.total, TREE_DEPTH_MEDIAN, COMPUTE_TIME_MEDIAN)
 
 
-def _cell_table(doc: dict[str, Any], cells: list[dict[str, Any]], key: str) -> list[str]:
+def _cell_table(doc: dict[str, Any], cells: list[dict[str, Any]], metric: MetricKey) -> list[str]:
+    key = str(metric)  # the JSON key
     lines = ["| cell | SDHL mean [95 % CI] | baseline mean [95 % CI] | SDHL − baseline [95 % CI] | change [95 % CI] |",
              "|---|---|---|---|---|"]
     for c in cells:
@@ -490,33 +506,33 @@ def draw_figures(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, A
     reps = [c for c in cells if (c["case"], c["accel"], c["range"]) in
             ((1, 2.0, 2.0), (2, -6.0, 5.0))] or cells[:2]
     figures += _trajectory_and_tree_figures(details, reps, settle, out, with_seed=True)
-    figures.append(fig_grid_bars(doc, [("accel_range.f1", "F1"), ("accel_range.f2", "F2")],
+    figures.append(fig_grid_bars(doc, [(ACCEL_RANGE.f(1), "F1"), (ACCEL_RANGE.f(2), "F2")],
                                  "acceleration range (m/s²)", "Follower acceleration range",
                                  out / "fig_accel_range.png"))
-    figures.append(fig_grid_bars(doc, [("fft_mean_magnitude.mean", "")], "mean |A(f)| (m/s²)",
+    figures.append(fig_grid_bars(doc, [(FFT_MEAN_MAGNITUDE.mean, "")], "mean |A(f)| (m/s²)",
                                  "Oscillation magnitude: mean FFT magnitude of follower acceleration (mean of F1, F2)",
                                  out / "fig_fft_magnitude.png"))
-    figures.append(fig_grid_bars(doc, [("fft_mean_frequency.mean", "")], "mean frequency (Hz)",
+    figures.append(fig_grid_bars(doc, [(FFT_MEAN_FREQUENCY.mean, "")], "mean frequency (Hz)",
                                  "Oscillation frequency: magnitude-weighted mean frequency (mean of F1, F2)",
                                  out / "fig_fft_frequency.png"))
     for gtitle, sub in _groups(cells):
         name = "case1" if sub[0]["case"] == 1 else "case2" if sub[0]["case"] == 2 else "replay"
         if any((c["cell"], "sdhl") in details for c in sub):
             figures.append(fig_spectra(details, sub, settle, gtitle.split(":")[0], out / f"fig_spectra_{name}.png"))
-    figures.append(fig_grid_bars(doc, [("min_ps.min", "")], "minimum P_s",
+    figures.append(fig_grid_bars(doc, [(MIN_PS.min, "")], "minimum P_s",
                                  "Minimum perceived safety P_s (lower of F1, F2)", out / "fig_min_ps.png",
                                  hline=PS_C / 2,
                                  hline_label=f"P_s = {PS_C / 2:g} (TTC = {PS_HALF_TTC:g} s)"))
-    figures.append(fig_grid_bars(doc, [("max_inverse_ttc.max", "")], "peak 1/TTC (1/s)",
+    figures.append(fig_grid_bars(doc, [(MAX_INVERSE_TTC.max, "")], "peak 1/TTC (1/s)",
                                  f"Peak closing rate over gap, 1/TTC (higher of F1, F2; 1/{PS_HALF_TTC:g} s ↔ "
                                  f"P_s = {PS_C / 2:g})", out / "fig_inverse_ttc.png", hline=1 / PS_HALF_TTC,
                                  hline_label=f"1/TTC = 1/{PS_HALF_TTC:g} s"))
-    figures.append(fig_grid_bars(doc, [("min_gap.f1", "F1"), ("min_gap.f2", "F2")], "minimum gap (m)",
+    figures.append(fig_grid_bars(doc, [(MIN_GAP.f(1), "F1"), (MIN_GAP.f(2), "F2")], "minimum gap (m)",
                                  "Minimum following distance", out / "fig_min_gap.png", hline=SAFETY_GAP,
                                  hline_label=f"safety gap {SAFETY_GAP:g} m"))
-    figures.append(fig_grid_bars(doc, [("oscillation_transfer", "")], "O_t", "Oscillation transfer O_t = range F2 / F1",
+    figures.append(fig_grid_bars(doc, [(OSCILLATION_TRANSFER, "")], "O_t", "Oscillation transfer O_t = range F2 / F1",
                                  out / "fig_ot.png", hline=1.0, hline_label="O_t = 1"))
-    figures.append(fig_grid_bars(doc, [("string_stability_gain", "")], "peak |A2/A1|",
+    figures.append(fig_grid_bars(doc, [(STRING_STABILITY_GAIN, "")], "peak |A2/A1|",
                                  "String stability: peak spectral gain follower 2 / follower 1",
                                  out / "fig_string_gain.png", hline=1.0, hline_label="gain 1"))
     compute = doc.get("compute_time")
@@ -762,7 +778,7 @@ def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: d
           "change (paired bootstrap interval). Units: see each heading.", ""]
     desc = {k: (u, d) for k, u, d in SCALARS}
     for key in TABLE_KEYS:
-        unit, text = desc[key]
+        unit, text = desc[str(key)]
         L += [f"### {text}" + (f" ({unit})" if unit else ""), ""]
         L += _cell_table(doc, cells, key)
         L.append("")
@@ -773,8 +789,9 @@ def _report_lines(doc: dict[str, Any], cells: list[dict[str, Any]], sil_times: d
     return L
 
 
-def _cell_means(doc: dict[str, Any], key: str) -> list[tuple[dict[str, Any], float, float]]:
-    """(cell, SDHL mean, baseline mean) of ``key`` for every cell where both exist."""
+def _cell_means(doc: dict[str, Any], metric: MetricKey) -> list[tuple[dict[str, Any], float, float]]:
+    """(cell, SDHL mean, baseline mean) of ``metric`` for every cell where both exist."""
+    key = str(metric)  # the JSON key
     out = []
     for c in _cells(doc):
         s, b = _agg(doc, c["cell"], "sdhl"), _agg(doc, c["cell"], "baseline")
@@ -839,7 +856,7 @@ def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, An
     if camp.get("grid") == "human":
         return human_notes(doc)
     lines = ["### Where SDHL does worse than the paper reports", ""]
-    gaps = _cell_means(doc, "min_gap.min")
+    gaps = _cell_means(doc, MIN_GAP.min)
     if gaps:
         worse = [(c, s - b) for c, s, b in gaps if s < b]
         c_worst, d_worst = min(((c, s - b) for c, s, b in gaps), key=lambda x: x[1])
@@ -853,7 +870,7 @@ def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, An
             "gap weight is traded against the "
             "probability-weighted input cost. The paper's +5.49 % is not reproduced; with these weights we would "
             "not expect it.")
-    inv = _cell_means(doc, "max_inverse_ttc.max")
+    inv = _cell_means(doc, MAX_INVERSE_TTC.max)
     if inv:
         higher = sum(1 for _, s, b in inv if s > b)
         lines.append(
@@ -862,7 +879,7 @@ def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, An
             f"cancelled). Every TTC stays far above the P_s = {PS_C / 2:g} level of {PS_HALF_TTC:g} s (next section).")
     s_chk = chk.get("sdhl")
     if s_chk and s_chk.get("runs_with_ot"):
-        ots = _cell_means(doc, "oscillation_transfer")
+        ots = _cell_means(doc, OSCILLATION_TRANSFER)
         above = [(c, s) for c, s, _ in ots if s >= 1.0]
         lines.append(
             f"- **O_t < 1 in every case** (paper) does not hold: SDHL has O_t >= 1 in "
@@ -907,18 +924,18 @@ def setup_notes(doc: dict[str, Any], details: dict[tuple[str, str], dict[str, An
         noise_text = (f" In the settle period, where nothing but that noise acts, follower 1's acceleration has a "
                       f"standard deviation of {noise['baseline']:.3f} m/s² with the baseline and "
                       f"{noise['sdhl']:.3f} m/s² with SDHL (mean over the stored runs).")
-    jerk = _cell_means(doc, "rms_jerk.f1")
+    jerk = _cell_means(doc, RMS_JERK.f(1))
     jerk_text = ""
     if jerk:
         jerk_text = (f" Follower 1's RMS jerk is {np.mean([s for _, s, _ in jerk]):.2f} m/s³ with SDHL against "
                      f"{np.mean([b for _, _, b in jerk]):.2f} m/s³ with the baseline (mean over cells).")
-    red = _cell_means(doc, "accel_range.f1")
+    red = _cell_means(doc, ACCEL_RANGE.f(1))
     reduction_text = ""
     if len(red) >= 2:
         rel = sorted(((c, 100.0 * (s - b) / b) for c, s, b in red if b), key=lambda x: x[1])
         reduction_text = (f" Follower 1's range falls most in {rel[0][0]['label']} ({rel[0][1]:+.0f} %) and least in "
                           f"{rel[-1][0]['label']} ({rel[-1][1]:+.0f} %).")
-    depths = _cell_means(doc, "tree_depth.median")
+    depths = _cell_means(doc, TREE_DEPTH_MEDIAN)
     depth_text = "see the per-cell tables"
     if depths:
         dmin = min(d for _, d, _ in depths)
