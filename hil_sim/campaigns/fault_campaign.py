@@ -266,7 +266,21 @@ def execute(jobs: Sequence[dict[str, Any]], workers: int) -> tuple[list[dict[str
     return results, partial
 
 
-def write_outputs(out: Path, report: dict[str, Any], summary: dict[str, Any], meta: dict[str, Any]) -> None:
-    """``campaign.json`` and ``campaign.md`` in ``out``, each written atomically."""
+def document(results: list[dict[str, Any]], jobs: Sequence[dict[str, Any]], schedules: list[Any], *, seeds: int,
+             duration: float, followers: int, workers: int, wall_s: float, partial: bool,
+             faults_dir: str) -> dict[str, Any]:
+    """The campaign's summary document (``campaign.json``, ``--json``): ``meta``, ``partial``, the
+    :func:`summarize` rows and verdict, and every run's result by name."""
+    summary = summarize(results, schedules)
+    meta = {"runs": len(results), "planned_runs": len(jobs), "schedules": len(schedules),
+            "cases": sorted({j["case"] for j in jobs}), "seeds": seeds,
+            "controllers": sorted({j["controller"] for j in jobs}, key=lambda c: c != "sdhl"),
+            "duration": duration, "followers": followers, "workers": workers, "wall_s": wall_s,
+            "partial": partial, "faults_dir": faults_dir}
+    return {"meta": meta, "partial": partial, **summary, "runs": sorted(results, key=lambda r: r["name"])}
+
+
+def write_outputs(out: Path, report: dict[str, Any]) -> None:
+    """``campaign.json`` and ``campaign.md`` of a :func:`document` in ``out``, each written atomically."""
     write_text_atomic(Path(out) / "campaign.json", dumps(report) + "\n")
-    write_text_atomic(Path(out) / "campaign.md", format_markdown(summary, meta))
+    write_text_atomic(Path(out) / "campaign.md", format_markdown(report, report["meta"]))

@@ -108,7 +108,7 @@ def _ensure_solvers(controllers: list[str], build_dir: Path, allow_generate: boo
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil_sim.campaigns.fault_campaign import execute, format_text, summarize, write_outputs
+    from hil_sim.campaigns.fault_campaign import document, execute, format_text, write_outputs
     from hil_sim.jobs import sigterm_as_interrupt
 
     writable_dir(args.out)
@@ -119,18 +119,14 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         results, partial = execute(jobs, args.workers)
         wall = time.perf_counter() - t0
-        summary = summarize(results, schedules)
-        meta = {"runs": len(results), "planned_runs": len(jobs), "schedules": len(schedules),
-                "cases": sorted({j["case"] for j in jobs}), "seeds": args.seeds,
-                "controllers": sorted({j["controller"] for j in jobs}, key=lambda c: c != "sdhl"),
-                "duration": args.duration, "followers": args.followers, "workers": args.workers, "wall_s": wall,
-                "partial": partial, "faults_dir": str(args.faults) if args.faults else "builtin"}
-        report = {"meta": meta, "partial": partial, **summary, "runs": sorted(results, key=lambda r: r["name"])}
-        write_outputs(args.out, report, summary, meta)
+        report = document(results, jobs, schedules, seeds=args.seeds, duration=args.duration,
+                          followers=args.followers, workers=args.workers, wall_s=wall, partial=partial,
+                          faults_dir=str(args.faults) if args.faults else "builtin")
+        write_outputs(args.out, report)
         if args.json:
             print_json(report)
         else:
-            print(format_text(summary))
+            print(format_text(report))
             print(f"\n{len(results)} runs in {wall:.0f} s ({args.workers} workers); "
                   f"{args.out / 'campaign.md'}, {args.out / 'campaign.json'}")
         if partial:
