@@ -67,6 +67,15 @@ def write_json_atomic(path: str | os.PathLike[str], obj: Any, *, fsync: bool = F
 # -- progress ----------------------------------------------------------------------------------------------------
 
 
+def fmt_cell(x: Any, digits: int = 2, none: str = "–") -> str:
+    """A table cell of a campaign's report: a float to ``digits`` decimals, ``none`` for a missing value."""
+    if x is None:
+        return none
+    if isinstance(x, float):
+        return f"{x:.{digits}f}"
+    return str(x)
+
+
 def progress_bar(total: float | None, desc: str, *, enabled: bool | None = True, **options: Any) -> Any:
     """A tqdm bar on stderr (stdout stays the command's output). ``enabled=None`` shows it only on a terminal
     (tqdm's own test); ``options`` go to tqdm as they are (``unit``, ``leave``, ``initial``, ``mininterval``...)."""

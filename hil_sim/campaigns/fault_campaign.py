@@ -18,7 +18,7 @@ from typing import Any
 
 from sdhl_runtime.jsonio import dumps
 
-from ..jobs import ProcessPool, progress_bar, write_text_atomic
+from ..jobs import ProcessPool, fmt_cell, progress_bar, write_text_atomic
 
 CASES = {1: (2.0, 2.0), 2: (-6.0, 5.0)}  # case -> (accel, range), as `sdhl sil`'s defaults
 MODES = ("SDHL", "ACC", "STOP")
@@ -91,11 +91,7 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _fmt(x: Any, digits: int = 1) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, float):
-        return f"{x:.{digits}f}"
-    return str(x)
+    return fmt_cell(x, digits, none="-")
 
 
 def summarize(results: list[dict[str, Any]], schedules: list[Any]) -> dict[str, Any]:

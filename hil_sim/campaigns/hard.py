@@ -46,7 +46,7 @@ import numpy as np
 
 from sdhl_runtime.errors import ConfigError
 
-from ..jobs import write_text_atomic
+from ..jobs import fmt_cell, write_text_atomic
 from .evaluate import Cell
 from .run_metrics import MIN_TTC
 from ..traffic.profiles import CRUISE_SPEED, PiecewiseAccelProfile
@@ -464,11 +464,7 @@ def paired_min_ttc(doc: dict[str, Any]) -> list[dict[str, Any]]:
 
 
 def _f(x: Any, d: int = 2) -> str:
-    if x is None:
-        return "–"
-    if isinstance(x, float):
-        return f"{x:.{d}f}"
-    return str(x)
+    return fmt_cell(x, d)
 
 
 def report_lines(doc: dict[str, Any]) -> list[str]:
