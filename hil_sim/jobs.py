@@ -93,17 +93,29 @@ def _ignore_sigint() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+def _init_worker(initializer: Callable[..., None] | None, initargs: tuple) -> None:
+    """Every worker ignores SIGINT (the coordinator decides), then runs the caller's initializer."""
+    _ignore_sigint()
+    if initializer is not None:
+        initializer(*initargs)
+
+
 class ProcessPool:
     """A ``ProcessPoolExecutor`` with ``spawn``ed workers (no fork of a process that may run threads, such as
     tqdm's monitor) that ignore SIGINT. ``with`` closes it (waits for what runs, cancels what has not started)."""
 
-    def __init__(self, workers: int) -> None:
+    def __init__(self, workers: int, initializer: Callable[..., None] | None = None, initargs: tuple = ()) -> None:
         self.workers = workers
         self._pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
-                                         initializer=_ignore_sigint)
+                                         initializer=_init_worker, initargs=(initializer, initargs))
 
     def submit(self, fn: Callable[..., Any], /, *args: Any) -> Future:
         return self._pool.submit(fn, *args)
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> list[Any]:
+        """``[fn(item) for item in items]`` over the workers, in order (for state a worker's ``initializer``
+        built once, such as a calibration objective)."""
+        return [f.result() for f in [self._pool.submit(fn, item) for item in items]]
 
     @staticmethod
     def as_completed(futures: Iterable[Future]) -> Iterator[Future]:

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import inspect
 import math
-import multiprocessing
 import time
 import zlib
 from collections import OrderedDict
@@ -53,7 +52,7 @@ from sdhl_runtime.config import DriverModel
 from sdhl_runtime.driver_model import acceleration_std, mean_acceleration, one_step_loglik
 from sdhl_runtime.errors import ConfigError
 
-from ..jobs import progress_bar
+from ..jobs import ProcessPool, progress_bar
 from .calib_data import OneStepSamples, Pair, one_step_samples
 from .calib_sim import TrajectoryBatch
 
@@ -238,15 +237,14 @@ class Objective:
         self.n_evals = 0
         self._pool = None
         if workers > 1 and isinstance(terms, TrajectoryTerms) and pairs is not None:
-            # spawn, not fork: the parent may run threads (tqdm's monitor), and fork with threads can deadlock.
-            ctx = multiprocessing.get_context("spawn")
-            self._pool = ctx.Pool(workers, initializer=_init_worker, initargs=(list(pairs), terms.speed_weight))
+            # the campaigns' pool (hil_sim.jobs: spawned workers, SIGINT left to this process), each worker
+            # building its objective once
+            self._pool = ProcessPool(workers, initializer=_init_worker, initargs=(list(pairs), terms.speed_weight))
             self._workers = workers
 
     def close(self) -> None:
         if self._pool is not None:
-            self._pool.terminate()
-            self._pool.join()
+            self._pool.close()
             self._pool = None
 
     def terms(self, z: np.ndarray) -> np.ndarray:
