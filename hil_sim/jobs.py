@@ -85,6 +85,45 @@ def progress_bar(total: float | None, desc: str, *, enabled: bool | None = True,
                 **options)
 
 
+# -- the run store -----------------------------------------------------------------------------------------------
+
+
+class RunStore:
+    """One JSON record per finished run under ``out/runs/``, written atomically (temporary file, fsync, rename),
+    found again by its id and the fingerprint of what made it: a campaign that is run again reuses what it
+    already has (``sdhl evaluate``'s grids and ``sdhl campaign``). A run is named by a string or by anything
+    with an ``id`` (``hil_sim.campaigns.evaluate.RunSpec``)."""
+
+    def __init__(self, out: Path) -> None:
+        from sdhl_runtime.errors import ConfigError
+
+        self.dir = Path(out) / "runs"
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError("--out", f"cannot create {self.dir}: {exc.strerror or exc}") from None
+        for stale in self.dir.glob(".*.tmp"):  # left by a writer killed mid-write; never a finished run
+            stale.unlink(missing_ok=True)
+
+    def path(self, run: Any) -> Path:
+        return self.dir / f"{run if isinstance(run, str) else run.id}.json"
+
+    def load(self, run: Any, fingerprint: str) -> dict[str, Any] | None:
+        """The stored record of ``run`` if it is complete and has ``fingerprint``, else None."""
+        try:
+            record = json.loads(self.path(run).read_text())
+        except (OSError, ValueError):
+            return None
+        if not isinstance(record, dict) or record.get("fingerprint") != fingerprint:
+            return None
+        return record
+
+    def save(self, record: dict[str, Any]) -> Path:
+        """Store ``record`` (its ``id`` names the file)."""
+        return write_json_atomic(self.dir / f"{record['id']}.json", record, fsync=True,
+                                 dumps=lambda r: json.dumps(r, allow_nan=False, separators=(",", ":")))
+
+
 # -- the process pool --------------------------------------------------------------------------------------------
 
 

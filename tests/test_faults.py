@@ -624,6 +624,16 @@ def test_campaign_cli_summary_json_and_markdown(build_dir, tmp_path, capsys):
     md = (tmp_path / "out" / "campaign.md").read_text()
     assert "| fault |" in md and "sdhl: PASS" in md
     assert json.loads((tmp_path / "out" / "campaign.json").read_text())["verdict"] == report["verdict"]
+    assert report["meta"]["reused_runs"] == 0 and len(list((tmp_path / "out" / "runs").glob("*.json"))) == 6
+    # run again into the same folder: every run comes from the store, the same summary; a changed job reruns
+    args = ["campaign", "--faults", str(faults), "--seeds", "1", "--cases", "2", "--duration", "30", "--workers",
+            "1", "--out", str(tmp_path / "out"), "--build-dir", str(build_dir), "--json"]
+    assert main(args) == 0
+    again = json.loads(capsys.readouterr().out)
+    assert again["meta"]["reused_runs"] == 6
+    assert again["rows"] == report["rows"] and again["runs"] == report["runs"]
+    assert main([*args[:8], "31", *args[9:]]) == 0
+    assert json.loads(capsys.readouterr().out)["meta"]["reused_runs"] == 0
 
 
 def test_campaign_in_a_process_pool(build_dir, tmp_path):

@@ -41,7 +41,7 @@ from sdhl_runtime.config import SdhlConfig, spec_hash
 from sdhl_runtime.errors import ConfigError, SdhlError
 from sdhl_runtime.state import ControllerInput
 
-from ..jobs import ProcessPool, progress_bar, write_json_atomic
+from ..jobs import ProcessPool, RunStore, progress_bar
 from .run_metrics import (
     ACCEL_RANGE,
     FFT_MEAN_FREQUENCY,
@@ -598,36 +598,6 @@ def plain(obj: Any) -> Any:
 
 
 # -- storage -----------------------------------------------------------------------------------------------------
-
-
-class RunStore:
-    """One JSON file per finished run under ``out/runs/``, written atomically (temporary file, fsync, rename)."""
-
-    def __init__(self, out: Path) -> None:
-        self.dir = Path(out) / "runs"
-        try:
-            self.dir.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ConfigError("--out", f"cannot create {self.dir}: {exc.strerror or exc}") from None
-        for stale in self.dir.glob(".*.tmp"):  # left by a writer killed mid-write; never a finished run
-            stale.unlink(missing_ok=True)
-
-    def path(self, spec: RunSpec) -> Path:
-        return self.dir / f"{spec.id}.json"
-
-    def load(self, spec: RunSpec, fingerprint: str) -> dict[str, Any] | None:
-        """The stored record of ``spec`` if it is complete and from the same campaign settings, else None."""
-        try:
-            record = json.loads(self.path(spec).read_text())
-        except (OSError, ValueError):
-            return None
-        if not isinstance(record, dict) or record.get("fingerprint") != fingerprint:
-            return None
-        return record
-
-    def save(self, record: dict[str, Any]) -> Path:
-        return write_json_atomic(self.dir / f"{record['id']}.json", record, fsync=True,
-                                 dumps=lambda r: json.dumps(r, allow_nan=False, separators=(",", ":")))
 
 
 # -- executors ---------------------------------------------------------------------------------------------------

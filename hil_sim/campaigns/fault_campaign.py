@@ -1,7 +1,9 @@
 """The fault-injection campaign (``sdhl campaign``): every fault schedule x case x seed x controller, in the SIL.
 
 :func:`plan_jobs` lays the runs out, :func:`execute` runs them on the shared process pool
-(:class:`hil_sim.jobs.ProcessPool`) or in-process, :func:`run_job` is one run (in a worker), :func:`summarize`
+(:class:`hil_sim.jobs.ProcessPool`) or in-process and keeps each result in the campaigns' run store
+(:class:`hil_sim.jobs.RunStore`, ``OUT/runs/<name>.json``: a campaign run again into the same folder reuses the
+runs whose job and solver libraries are unchanged), :func:`run_job` is one run (in a worker), :func:`summarize`
 aggregates per (schedule, case, controller) with the verdict, and :func:`write_outputs` writes ``campaign.json``
 and ``campaign.md``. The CLI (``sdhl_runtime/cli/campaign.py``) only parses and checks the arguments;
 docs/faults.md describes the schedules, the detection latency and the verdict.
@@ -9,6 +11,8 @@ docs/faults.md describes the schedules, the detection latency and the verdict.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import statistics
 import sys
 import time
@@ -18,10 +22,11 @@ from typing import Any
 
 from sdhl_runtime.jsonio import dumps
 
-from ..jobs import ProcessPool, fmt_cell, progress_bar, write_text_atomic
+from ..jobs import ProcessPool, RunStore, fmt_cell, progress_bar, write_text_atomic
 
 CASES = {1: (2.0, 2.0), 2: (-6.0, 5.0)}  # case -> (accel, range), as `sdhl sil`'s defaults
 MODES = ("SDHL", "ACC", "STOP")
+RECORD_VERSION = 1  # of a stored run's result; a change makes every stored run stale
 
 
 def plan_jobs(schedules: Sequence[Any], controllers: Sequence[str], cases: Sequence[int], seeds: int,
@@ -233,25 +238,68 @@ class _Progress:
             self.bar.close()
 
 
-def execute(jobs: Sequence[dict[str, Any]], workers: int) -> tuple[list[dict[str, Any]], bool]:
-    """Every job's :func:`run_job` result as it finishes, and whether the campaign was interrupted (Ctrl-C, or
-    SIGTERM made a KeyboardInterrupt by the caller): the runs not started are cancelled, those in flight are
-    waited for and left out, and the results so far come back (a partial campaign)."""
+def _library_sha256(build_dir: str, controller: str) -> str | None:
+    from sdhl_runtime.config import SdhlConfig
+    from sdhl_runtime.solver import library_path
+
+    try:
+        return hashlib.sha256(library_path(SdhlConfig(controller=controller), Path(build_dir)).read_bytes()
+                              ).hexdigest()
+    except OSError:
+        return None
+
+
+def fingerprint(job: dict[str, Any], solver_sha256: str | None) -> str:
+    """What a stored result of ``job`` must have been made from: the job itself (schedule, case, seed,
+    controller, duration, followers, timeout, folders) and the compiled library it loaded."""
+    data = {"version": RECORD_VERSION, "job": job, "solver_sha256": solver_sha256}
+    return hashlib.sha256(json.dumps(data, sort_keys=True, default=str).encode()).hexdigest()[:20]
+
+
+def execute(jobs: Sequence[dict[str, Any]], workers: int, store: RunStore | None = None
+            ) -> tuple[list[dict[str, Any]], bool, int]:
+    """Every job's :func:`run_job` result as it finishes, whether the campaign was interrupted (Ctrl-C, or
+    SIGTERM made a KeyboardInterrupt by the caller: the runs not started are cancelled, those in flight are
+    waited for and left out, and the results so far come back, a partial campaign), and how many results came
+    from ``store`` (each new one is saved there as it arrives)."""
     results: list[dict[str, Any]] = []
     progress = _Progress(len(jobs))
     partial = False
+    shas: dict[tuple[str, str], str | None] = {}
+    prints: dict[str, str] = {}
+    todo: list[dict[str, Any]] = []
+    for job in jobs:
+        if store is None:
+            todo.append(job)
+            continue
+        key = (job["build_dir"], job["controller"])
+        if key not in shas:
+            shas[key] = _library_sha256(*key)
+        prints[job["name"]] = fingerprint(job, shas[key])
+        record = store.load(job["name"], prints[job["name"]])
+        if record is not None and isinstance(record.get("result"), dict):
+            results.append(record["result"])
+            progress.update(results[-1])
+        else:
+            todo.append(job)
+    reused = len(results)
+
+    def done(result: dict[str, Any]) -> None:
+        results.append(result)
+        if store is not None:
+            store.save({"id": result["name"], "fingerprint": prints[result["name"]], "result": result})
+        progress.update(result)
+
     try:
         if workers == 1:
-            for job in jobs:
-                results.append(run_job(job))
-                progress.update(results[-1])
+            for job in todo:
+                done(run_job(job))
         else:
             with ProcessPool(workers) as pool:
-                pending = [pool.submit(run_job, job) for job in jobs]
+                pending = [pool.submit(run_job, job) for job in todo]
                 try:
                     for fut in pool.as_completed(pending):
-                        results.append(fut.result())
-                        progress.update(results[-1])
+                        done(fut.result())
                 except KeyboardInterrupt:
                     pool.stop(pending)
                     raise
@@ -259,12 +307,12 @@ def execute(jobs: Sequence[dict[str, Any]], workers: int) -> tuple[list[dict[str
         partial = True
     finally:
         progress.close()
-    return results, partial
+    return results, partial, reused
 
 
 def document(results: list[dict[str, Any]], jobs: Sequence[dict[str, Any]], schedules: list[Any], *, seeds: int,
              duration: float, followers: int, workers: int, wall_s: float, partial: bool,
-             faults_dir: str) -> dict[str, Any]:
+             faults_dir: str, reused: int = 0) -> dict[str, Any]:
     """The campaign's summary document (``campaign.json``, ``--json``): ``meta``, ``partial``, the
     :func:`summarize` rows and verdict, and every run's result by name."""
     summary = summarize(results, schedules)
@@ -272,7 +320,7 @@ def document(results: list[dict[str, Any]], jobs: Sequence[dict[str, Any]], sche
             "cases": sorted({j["case"] for j in jobs}), "seeds": seeds,
             "controllers": sorted({j["controller"] for j in jobs}, key=lambda c: c != "sdhl"),
             "duration": duration, "followers": followers, "workers": workers, "wall_s": wall_s,
-            "partial": partial, "faults_dir": faults_dir}
+            "partial": partial, "faults_dir": faults_dir, "reused_runs": reused}
     return {"meta": meta, "partial": partial, **summary, "runs": sorted(results, key=lambda r: r["name"])}
 
 

@@ -109,7 +109,7 @@ def _ensure_solvers(controllers: list[str], build_dir: Path, allow_generate: boo
 
 def run(args: argparse.Namespace) -> int:
     from hil_sim.campaigns.fault_campaign import document, execute, format_text, write_outputs
-    from hil_sim.jobs import sigterm_as_interrupt
+    from hil_sim.jobs import RunStore, sigterm_as_interrupt
 
     writable_dir(args.out)
     jobs, schedules = _jobs(args)
@@ -117,17 +117,18 @@ def run(args: argparse.Namespace) -> int:
 
     with sigterm_as_interrupt():  # kill ends it as Ctrl-C does, with the partial outputs written
         t0 = time.perf_counter()
-        results, partial = execute(jobs, args.workers)
+        results, partial, reused = execute(jobs, args.workers, RunStore(args.out))
         wall = time.perf_counter() - t0
         report = document(results, jobs, schedules, seeds=args.seeds, duration=args.duration,
                           followers=args.followers, workers=args.workers, wall_s=wall, partial=partial,
-                          faults_dir=str(args.faults) if args.faults else "builtin")
+                          faults_dir=str(args.faults) if args.faults else "builtin", reused=reused)
         write_outputs(args.out, report)
         if args.json:
             print_json(report)
         else:
             print(format_text(report))
-            print(f"\n{len(results)} runs in {wall:.0f} s ({args.workers} workers); "
+            print(f"\n{len(results)} runs ({reused} reused from {args.out / 'runs'}) in {wall:.0f} s "
+                  f"({args.workers} workers); "
                   f"{args.out / 'campaign.md'}, {args.out / 'campaign.json'}")
         if partial:
             print(f"sdhl campaign: interrupted after {len(results)} of {len(jobs)} runs; partial summary written "
