@@ -185,7 +185,7 @@ def _ensure_solvers(config: Any, build_dir: Path, allow_generate: bool) -> list[
 def _compute_time(args: argparse.Namespace, config: Any, build_dir: Path, records: dict[str, Any],
                   specs: list[Any]) -> dict[str, Any] | None:
     """A measurement over the tree cell's recorded states (cached in OUT), when there is no ``--profile``."""
-    from hil_sim.campaigns import evaluate as ev
+    from hil_sim.jobs import write_json_atomic
     from hil_sim.campaigns.evaluate import inputs_from_series, measure_compute_time
 
     from ..config import spec_hash
@@ -212,7 +212,7 @@ def _compute_time(args: argparse.Namespace, config: Any, build_dir: Path, record
     result = measure_compute_time(config, build_dir, sizes, states, repeat=3,
                                   allow_generate=not args.no_generate)
     result["states_from"] = tree_rec["id"]
-    ev.write_json_atomic(cache, {"key": key, "compute_time": result})
+    write_json_atomic(cache, {"key": key, "compute_time": result})
     return result
 
 
@@ -272,6 +272,7 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
 
     from hil_sim.campaigns import adaptation
     from hil_sim.campaigns import evaluate as ev
+    from hil_sim.jobs import write_json_atomic
 
     outs = {mode: args.out / f"adapt-{mode}" for mode in ("off", "on")}
     code = _campaign(args, config.with_adapt(False), cells, outs["off"], emit=not args.json)
@@ -292,7 +293,7 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
             if path.exists():
                 records[mode][cell.id] = json.loads(path.read_text())
     doc = adaptation.compare(cells, records["off"], records["on"])
-    ev.write_json_atomic(args.out / "adaptation.json", doc)
+    write_json_atomic(args.out / "adaptation.json", doc)
     command = "sdhl " + " ".join(sys.argv[1:]) if sys.argv and sys.argv[0].endswith("sdhl") else ""
     (args.out / "adaptation.md").write_text(adaptation.report_markdown(doc, command))
     fig = None if args.no_figures else adaptation.plot(doc, args.out / "fig_adaptation.png")
@@ -315,6 +316,7 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
 def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path, emit: bool = True) -> int:
     """One campaign into ``out``; ``emit``: print its summary (--adapt both prints one of its own instead)."""
     from hil_sim.campaigns import evaluate as ev
+    from hil_sim.jobs import write_json_atomic
     from hil_sim.jobs import sigterm_as_interrupt
     from hil_sim.reports.report import fmt_pct, fmt_pct_ci, setup_notes, write_report
 
@@ -355,7 +357,7 @@ def _campaign(args: argparse.Namespace, config: Any, cells: list[Any], out: Path
     if compute is None and outcome.records and not outcome.interrupted and args.grid != "hard":
         compute = _compute_time(args, config, build_dir, outcome.records, specs)
     doc = ev.document(specs, outcome, campaign, compute)
-    ev.write_json_atomic(out / "metrics.json", doc)
+    write_json_atomic(out / "metrics.json", doc)
     written: dict[str, Any] = {"report": None, "figures": []}
     if outcome.records and not outcome.interrupted:  # an interrupted campaign is left quickly: no figures
         details = ev.details(specs, outcome.records)
