@@ -88,7 +88,6 @@ static const SDHL_SHARED double SIGMA_FLOOR = 1e-12;
 static const SDHL_SHARED double PROB_FLOOR = 1e-12;
 /* scale of the primal residuals: the box [AMIN, AMAX] and the hinge offsets are metres and m/s^2 of order 1-10 */
 static const SDHL_SHARED double PRIMAL_SCALE = 1.0 + (AMAX > -AMIN ? AMAX : -AMIN);
-/* x+ = A x + B u + C w (eq. 6-9), row-major */
 /* GAP_ROW[d-1][k]: d(x_d(3))/d(u_k), the hinge's row of Gamma_d; zero for d <= 2 (actuator lag) */
 static const SDHL_SHARED double GAP_ROW[N_H][N_H] = {$gap_rows};
 static const SDHL_SHARED int GAP_ROW_NONZERO[N_H] = {$gap_row_nonzero};
@@ -114,12 +113,17 @@ typedef struct {
     int parent[NMAX], depth[NMAX], n_children[NMAX];
     double prob[NMAX], p_branch[NMAX], a_leader[NMAX], a_pred[NMAX], v_leader[NMAX], radar_gap[NMAX];
     double free_resp[NMAX][NX], x0[NX], v_hv;
-    /* this step's leader model (from the input, DRV_* order) */
-    double drv[DRV_LEN];
+    /* this step's leader model (from the input, DRV_* order), and its parameter-only subexpressions
+     * (${prefix}_driver_prepare, once per step) */
+    double drv[DRV_LEN], drv_q[$n_driver_q];
     /* the distribution of each node's children (eq. 13-14): moments, and the upper tails of the interior
      * edges 1..m-1 (the outer two are computed only when an end interval is added, see cand_value) */
     double kid_mean[NMAX], kid_sd[NMAX], kid_tail[NMAX][M_INT + 1];
     double pred_csum[NMAX]; /* predict_leader: the children's summed probability per node */
+    /* the leader model's radar-gap subexpressions (${prefix}_leader_gap, the optimal velocity) at the radar gap
+     * of a node's children, which all children of one parent share; kid_gap_root for the root's */
+    double kid_gap[NMAX][$n_leader_g], kid_gap_root[$n_leader_g];
+    unsigned char kid_gap_ok[NMAX];
     /* candidates (creation order = index) and the heap of the best candidate of each sibling group, max by
      * realisation probability, ties by creation order; cand_next chains a group in that order */
     int heap_n, cand_n;

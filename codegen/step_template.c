@@ -93,6 +93,11 @@ int ${prefix}_step(const double *in, double *U_out, double *info, void *workspac
     }
     memcpy(w->drv, in + IN_V0, sizeof w->drv);
     {
+        const double *arg[1] = {w->drv};
+        double *res[1] = {w->drv_q};
+        ${prefix}_driver_prepare(arg, res, 0, 0, 0);
+    }
+    {
         /* Definition 1 (generated): x = [h_L* - h_L, v_L - v, h_P* - h_P, v_P - v, a] */
         const double meas[7] = {(double)follower, in[IN_V], in[IN_A], in[IN_VL], in[IN_GAP_L], in[IN_VP],
                                 in[IN_GAP_P]};

@@ -105,11 +105,21 @@ static void push_children(ws_t *w, int node) {
     if (w->depth[node] >= N_H) return;
     {
         /* the leader model (eq. 11 or a relative, generated from codegen/symbolic.py): mean and spread of the
-         * leader's next acceleration from its state (v, s, a, v_HV) at this node */
+         * leader's next acceleration from its state (v, s, a, v_HV) at this node; its radar-gap part once per
+         * sibling group */
         const double x[4] = {w->v_leader[node], w->radar_gap[node], w->a_leader[node], w->v_hv};
-        const double *arg[2] = {w->drv, x};
-        double *res[2] = {&mean, &sd};
-        ${prefix}_leader_moments(arg, res, 0, 0, 0);
+        double *g = node == 0 ? w->kid_gap_root : w->kid_gap[w->parent[node]];
+        if (node == 0 || !w->kid_gap_ok[w->parent[node]]) {
+            const double *arg[3] = {w->drv, w->drv_q, &w->radar_gap[node]};
+            double *res[1] = {g};
+            ${prefix}_leader_gap(arg, res, 0, 0, 0);
+            if (node > 0) w->kid_gap_ok[w->parent[node]] = 1;
+        }
+        {
+            const double *arg[4] = {w->drv, w->drv_q, g, x};
+            double *res[2] = {&mean, &sd};
+            ${prefix}_leader_node(arg, res, 0, 0, 0);
+        }
     }
     w->kid_mean[node] = mean;
     w->kid_sd[node] = sd;
@@ -165,6 +175,7 @@ static void add_node(ws_t *w, int parent, double p_branch, double prob, double a
     w->parent[n] = parent;
     w->depth[n] = d;
     w->n_children[n] = 0;
+    w->kid_gap_ok[n] = 0;
     w->n_children[parent] += 1;
     w->p_branch[n] = p_branch;
     w->prob[n] = prob;
@@ -195,6 +206,7 @@ void grow_tree(ws_t *w, const double *in) {
     w->parent[0] = -1;
     w->depth[0] = 0;
     w->n_children[0] = 0;
+    w->kid_gap_ok[0] = 0;
     w->prob[0] = 1.0;
     w->p_branch[0] = 1.0;
     w->a_leader[0] = in[IN_AL];
