@@ -87,21 +87,11 @@ class Metric:
         """Follower ``k`` (1-based)."""
         return MetricKey(self.name, f"f{k}")
 
-    @property
-    def min(self) -> MetricKey:
-        return MetricKey(self.name, "min")
-
-    @property
-    def max(self) -> MetricKey:
-        return MetricKey(self.name, "max")
-
-    @property
-    def mean(self) -> MetricKey:
-        return MetricKey(self.name, "mean")
-
-    @property
-    def total(self) -> MetricKey:
-        return MetricKey(self.name, "total")
+    # the combinations over the followers (COMBINATIONS): MIN_GAP.min, SOLVER_FAILURES.total, ...
+    min = property(lambda self: MetricKey(self.name, "min"))
+    max = property(lambda self: MetricKey(self.name, "max"))
+    mean = property(lambda self: MetricKey(self.name, "mean"))
+    total = property(lambda self: MetricKey(self.name, "total"))
 
 
 def finite_number(x: Any) -> float | None:
