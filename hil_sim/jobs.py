@@ -64,7 +64,7 @@ def write_json_atomic(path: str | os.PathLike[str], obj: Any, *, fsync: bool = F
     return write_text_atomic(path, text + "\n", fsync=fsync)
 
 
-# -- progress ----------------------------------------------------------------------------------------------------
+# -- report cells ------------------------------------------------------------------------------------------------
 
 
 def fmt_cell(x: Any, digits: int = 2, none: str = "–") -> str:
@@ -74,6 +74,9 @@ def fmt_cell(x: Any, digits: int = 2, none: str = "–") -> str:
     if isinstance(x, float):
         return f"{x:.{digits}f}"
     return str(x)
+
+
+# -- progress ----------------------------------------------------------------------------------------------------
 
 
 def progress_bar(total: float | None, desc: str, *, enabled: bool | None = True, **options: Any) -> Any:
