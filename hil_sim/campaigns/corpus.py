@@ -282,6 +282,9 @@ class CorpusSpec:
     # paper grid (Table 1): cells (None = all 18) x seeds 0..paper_seeds-1
     paper_cells: tuple[tuple[int, float, float], ...] | None = None
     paper_seeds: int = 6
+    # without the recorded humans (no ../shared/data) the paper grid runs this many seeds instead, so that the
+    # closed-loop streams keep their share of the corpus (None: paper_seeds)
+    paper_seeds_without_data: int | None = 9
     paper_duration: float = 60.0
     # human grid: pairs of HUMAN_FILES (None = every pair), each cut to human_max_duration seconds
     human_pairs: tuple[int, ...] | None = None
@@ -324,7 +327,8 @@ class CorpusSpec:
         schedules, every sweep at a coarser step (the hinge at 1 cm), and the known failing states."""
         return cls(
             name="sample", loop_controllers=("sdhl",),
-            paper_cells=((1, 2.0, 2.0), (2, -6.0, 5.0)), paper_seeds=1, paper_duration=40.0,
+            paper_cells=((1, 2.0, 2.0), (2, -6.0, 5.0)), paper_seeds=1, paper_seeds_without_data=None,
+            paper_duration=40.0,
             human_pairs=(95, 2), human_max_duration=90.0,
             replay_pairs=(72,), replay_seeds=1,
             fault_schedules=("spoof", "noise_large", "actuator_lag"), fault_cases=(2,), fault_seeds=1,
@@ -430,16 +434,19 @@ def _stream_jobs(spec: CorpusSpec, build_dir: Path, data_dir: Path | None,
     nf, dt = spec.n_followers, SdhlConfig().vehicle.dt
     base = {"build_dir": str(build_dir), "n_followers": nf}
     jobs: list[dict[str, Any]] = []
+    have_data = data_dir is not None and data_dir.is_dir()
+    seeds = spec.paper_seeds if have_data or spec.paper_seeds_without_data is None else spec.paper_seeds_without_data
     for controller in spec.loop_controllers:
         for case, accel, rng in _cells(spec):
-            for seed in range(spec.paper_seeds):
+            for seed in range(seeds):
                 jobs.append({**base, "kind": "paper", "source": "paper_grid", "controller": controller,
                              "case": case, "accel": accel, "range": rng, "seed": seed,
                              "duration": spec.paper_duration,
                              "origin": f"paper:case{case}_a{accel:g}_r{rng:g}_seed{seed}:{controller}",
                              "weight": round(spec.paper_duration / dt) * nf})
-    if data_dir is None or not data_dir.is_dir():
-        notes.append(f"human and replay grids skipped: no data folder at {data_dir}")
+    if not have_data:
+        notes.append(f"human and replay grids skipped: no data folder at {data_dir} (the paper grid runs {seeds} "
+                     f"seeds instead of {spec.paper_seeds})")
     else:
         from ..calib.calib_data import load_pairs
 
