@@ -39,9 +39,11 @@ BACKUP_TEMPLATE = Path(__file__).with_name("backup_daqp.c")
 ADAPT_TEMPLATE = Path(__file__).with_name("adapt_template.c")
 # -O3: 5-8 % faster than -O2 on the replayed stream (docs/performance.md). -ffp-contract=off: no FMA contraction, so the
 # tree's probabilities are bit-identical to the numpy reference (ties in the best-first order stay ties).
-# -fno-math-errno lets gcc inline sqrt. No -march=native: the library must run on any x86-64 of the fleet.
+# -fno-math-errno lets gcc inline sqrt. -flto: the tree calls the generated model (<prefix>_model.c) for every node;
+# across units without it the calls cost 2.4 us of a 14 us tree phase at 50 nodes (docs/performance.md). No
+# -march=native: the library must run on any x86-64 of the fleet.
 CFLAGS = ("-O3", "-std=gnu99", "-fPIC", "-shared", "-Wall", "-Wextra", "-Wconversion", "-Wshadow", "-Werror",
-          "-ffp-contract=off", "-fno-math-errno")
+          "-ffp-contract=off", "-fno-math-errno", "-flto")
 
 
 def _c_list(values) -> str:
