@@ -38,9 +38,10 @@ class AdaptOptions:
     v_min: float = 1.0  # m/s, below it the leader is at standstill: no information on the dynamics
     excitation: float = 0.05  # m/s^2; a sample with |a| and |a_next| below it and |range rate| below 4x is unused
     z2_cap: float = 25.0  # cap on a squared standardised error (5 sigma): one glitch moves sigma0 by little
-    # the mean dynamics too (v0, beta, lambda, tau_r); False: sigma0 alone (on the human grid: a little less NLL
-    # gain, the closed loop as close to "off"; docs/adaptation.md has both)
-    adapt_mean: bool = True
+    # True: the mean dynamics too (v0, beta, lambda, tau_r). The default is sigma0 alone: on the human grid with
+    # the shipped per-depth node weights it lowers the NLL as much and leaves the closed loop as it is, while the
+    # mean dynamics make both followers 2 % rougher (docs/adaptation.md has both)
+    adapt_mean: bool = False
     v0: tuple[float, float] = (5.0, 50.0)  # m/s
     beta: tuple[float, float] = (1e-3, 3.0)  # 1/s
     lam: tuple[float, float] = (0.0, 2.0)  # 1/s

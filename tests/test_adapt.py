@@ -117,8 +117,8 @@ MEAN = AdaptOptions(adapt_mean=True)
 
 
 @pytest.mark.parametrize("model, options", [
-    ("ou_fvdm", AdaptOptions()),  # the default: the mean dynamics and sigma0
-    ("ou_fvdm", AdaptOptions(adapt_mean=False)),  # sigma0 alone
+    ("ou_fvdm", AdaptOptions()),  # the default: sigma0 alone
+    ("ou_fvdm", MEAN),  # the mean dynamics and sigma0
     ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0, adapt_mean=True)),
     ("fvdm", MEAN),
     ("paper", MEAN),
@@ -262,12 +262,13 @@ def test_non_finite_leader_sample_is_a_gap_not_a_lesson():
 
 
 @pytest.mark.skipif(not (DATA / "ngsim_i80_precise_pairs.csv").exists(), reason="needs ../shared/data")
-def test_on_a_recorded_driver_the_estimator_equals_the_reference():
+@pytest.mark.parametrize("options", [AdaptOptions(), MEAN], ids=["sigma0", "mean"])
+def test_on_a_recorded_driver_the_estimator_equals_the_reference(options):
     from hil_sim.calib_data import load_pairs
 
     p = load_pairs([DATA / "ngsim_i80_precise_pairs.csv"], [50])[0]
-    ctrl = _adaptive()
-    ref = Estimator("ou_fvdm", _prior(ctrl))
+    ctrl = _adaptive(options=options)
+    ref = Estimator("ou_fvdm", _prior(ctrl), opt=options)
     previous = None
     for k in range(p.n):
         x = (p.v_follower[k], p.a_follower[k], p.gap[k], p.v_leader[k] - p.v_follower[k])
@@ -304,7 +305,8 @@ def test_the_node_breaks_the_sample_sequence_over_a_gap_and_resets_for_a_new_lea
     from test_node import PERIOD, Platoon, feed
 
     config = SdhlConfig().with_adapt(True)
-    node = ControllerNode(follower_index=1, controller=Controller(config, build_dir=ensure(SdhlConfig())))
+    node = ControllerNode(follower_index=1, controller=Controller(config, build_dir=ensure(SdhlConfig()),
+                                                                  adapt_options=MEAN))
     est = node.controller.estimator
 
     def transitions() -> int:
