@@ -664,7 +664,8 @@ def test_family_cli_writes_params_with_provenance_and_scores(tmp_path: Path, cap
     assert 0.85 <= cv["ou_fvdm"]["cov90_speed@1s"] <= 0.95
     config = load_driver_params(out)
     assert config.driver.model == "ou_fvdm" and config.driver.tau_r == pytest.approx(stored["driver"]["tau_r"])
-    assert config.weights.node_weight == "per_depth"  # the controller setting the shipped file carries too
+    # the controller settings the shipped file carries too
+    assert config.weights.node_weight == "per_depth" and config.weights.M == 100.0
     assert (tmp_path / "family.png").stat().st_size > 20_000
 
 
@@ -681,8 +682,9 @@ def test_shipped_calibrated_params_load_and_carry_their_provenance() -> None:
     config = load_driver_params("calibrated")
     d = config.driver
     assert d.model in MODELS and d.branching == "gauss_hermite"
-    # a Gauss-Hermite tree is thin at depth: the shipped controller weighs every depth as a whole
-    assert config.weights.node_weight == "per_depth"
+    # a Gauss-Hermite tree is thin at depth: the shipped controller weighs every depth as a whole, and with that
+    # carries the hinge at a tenth of Table 2's weight
+    assert config.weights.node_weight == "per_depth" and config.weights.M == 100.0
     stored = json.loads(CALIBRATED_PARAMS.read_text())
     assert stored["driver"]["sigma0"] == d.sigma0
     prov = stored["provenance"]

@@ -17,6 +17,8 @@ from ..errors import ConfigError
 from .common import add_json, dumps, print_json, writable_dir
 
 DEFAULT_OUT = Path("build") / "calibration" / "params.json"
+# the hinge weight M that `--model` writes with the per-depth node weights (Table 2's is 1000; docs/safety.md)
+CALIBRATED_HINGE_WEIGHT = 100.0
 
 
 def add_parser(subparsers: Any) -> None:
@@ -157,8 +159,10 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
     summary = {
         "driver": driver_json,
         # ... and its Gauss-Hermite tree holds little mass at depth: every depth weighs as a whole in the cost, or
-        # the second half of the horizon hardly counts and the plan brakes late (docs/safety.md, node weights)
-        "weights": {"node_weight": "per_depth"},
+        # the second half of the horizon hardly counts and the plan brakes late; with every depth carrying the hinge
+        # in full, its weight is 100, not 1000, or a shortfall no input clears within the horizon turns into full
+        # braking followed by full acceleration (docs/safety.md, node weights and the hinge's weight)
+        "weights": {"node_weight": "per_depth", "M": CALIBRATED_HINGE_WEIGHT},
         "provenance": {
             "command": "sdhl calibrate " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["calibrate"] else
                                                     sys.argv[1:]),
