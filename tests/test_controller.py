@@ -542,3 +542,31 @@ def test_node_weight_is_checked_and_read_from_a_params_file(tmp_path):
     config = load_driver_params(path)
     assert config.weights.node_weight == "per_depth" and config.params_json()["node_weight"] == "per_depth"
     assert spec_hash(config) != spec_hash(SdhlConfig())
+
+
+def test_the_calibrated_hinge_weight_does_not_turn_a_short_opening_gap_into_full_brake_then_full_throttle():
+    """docs/safety.md, the hinge's weight with per-depth node weights: follower 1 is 6 m inside the desired gap (4 m
+    beyond e) at nearly the leader's speed, the leader pulling away (a state of the hard grid's 1 s frame loss).
+    No input clears the shortfall within the horizon. With every depth carrying Table 2's M = 1000, the plan is an
+    exact penalty: full braking, then full throttle. The shipped calibrated M = 100 brakes moderately. Both plans
+    are checked against the node-by-node reference."""
+    from sdhl_runtime.config import load_driver_params
+
+    shipped = load_driver_params("calibrated")
+    table2_m = dataclasses.replace(shipped, weights=dataclasses.replace(shipped.weights, M=1000.0))
+    s = ControllerInput(1, 6.14, -4.98, 5.98, 1.17, 8.99, 12.47, 1.02, 5.98, 1.17, 8.99)
+    plans = {}
+    for name, config in (("shipped", shipped), ("M1000", table2_m)):
+        ctrl = controller(config)
+        r = ctrl.step(s)
+        ref = solve_reference(node_qp(config, s))
+        assert r.ok and abs(r.u0 - ref.U[0]) <= 1e-6, (name, r.status, r.u0, ref.U[0])
+        plans[name] = (list(r.U[:r.depth]), ctrl.a_min, ctrl.a_max)
+
+    def bang_bang(plan: tuple[list[float], float, float]) -> bool:
+        U, lo, hi = plan
+        return min(U) <= lo + 1e-6 and max(U) >= hi - 1e-6
+
+    assert shipped.weights.M == 100.0 and shipped.weights.node_weight == "per_depth"
+    assert bang_bang(plans["M1000"]) and plans["M1000"][0][0] <= plans["M1000"][1] + 1e-6
+    assert not bang_bang(plans["shipped"]) and plans["shipped"][0][0] >= plans["shipped"][1] + 1.0
