@@ -8,6 +8,7 @@ when there is no bus), so the timing logic is tested without waiting.
 
 from __future__ import annotations
 
+import bisect
 import gc
 import time
 from dataclasses import dataclass, field
@@ -27,6 +28,16 @@ class Steppable(Protocol):
 
 # Histogram bucket upper edges in microseconds (the last bucket is open).
 HISTOGRAM_EDGES_US = (10, 20, 50, 100, 200, 500, 1_000, 2_000, 5_000, 10_000, 20_000, 50_000, 100_000)
+
+
+def histogram_bucket(value: float, edges: tuple[float, ...]) -> int:
+    """The bucket of ``value``: the first edge it does not exceed, ``len(edges)`` (the open one) above them all."""
+    return bisect.bisect_left(edges, value)
+
+
+def histogram_labels(edges: tuple[float, ...], unit: str) -> list[str]:
+    """``<=e<unit>`` for each edge, then ``>last<unit>`` for the open bucket."""
+    return [f"<={e}{unit}" for e in edges] + [f">{edges[-1]}{unit}"]
 
 
 def drain(bus: can.BusABC, quiet_s: float = 0.0, max_frames: int = 10_000) -> list[can.Message]:
@@ -54,16 +65,10 @@ class TimingStats:
         self.steps += 1
         if missed:
             self.deadline_misses += 1
-        us = compute_ns / 1000.0
-        for i, edge in enumerate(HISTOGRAM_EDGES_US):
-            if us <= edge:
-                self.histogram[i] += 1
-                break
-        else:
-            self.histogram[-1] += 1
+        self.histogram[histogram_bucket(compute_ns / 1000.0, HISTOGRAM_EDGES_US)] += 1
 
     def as_dict(self) -> dict[str, object]:
-        labels = [f"<={e}us" for e in HISTOGRAM_EDGES_US] + [f">{HISTOGRAM_EDGES_US[-1]}us"]
+        labels = histogram_labels(HISTOGRAM_EDGES_US, "us")
         return {"budget_us": self.budget_ns / 1000.0, "steps": self.steps, "deadline_misses": self.deadline_misses,
                 "late_starts": self.late_starts, "histogram": dict(zip(labels, self.histogram))}
 

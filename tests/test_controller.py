@@ -553,7 +553,7 @@ def test_the_calibrated_hinge_weight_does_not_turn_a_short_opening_gap_into_full
     from sdhl_runtime.config import load_driver_params
 
     shipped = load_driver_params("calibrated")
-    table2_m = dataclasses.replace(shipped, weights=dataclasses.replace(shipped.weights, M=1000.0))
+    table2_m = dataclasses.replace(shipped, weights=dataclasses.replace(shipped.weights, M=SdhlConfig().weights.M))
     s = ControllerInput(1, 6.14, -4.98, 5.98, 1.17, 8.99, 12.47, 1.02, 5.98, 1.17, 8.99)
     plans = {}
     for name, config in (("shipped", shipped), ("M1000", table2_m)):
@@ -561,12 +561,12 @@ def test_the_calibrated_hinge_weight_does_not_turn_a_short_opening_gap_into_full
         r = ctrl.step(s)
         ref = solve_reference(node_qp(config, s))
         assert r.ok and abs(r.u0 - ref.U[0]) <= 1e-6, (name, r.status, r.u0, ref.U[0])
-        plans[name] = (list(r.U[:r.depth]), ctrl.a_min, ctrl.a_max)
+        plans[name] = list(r.U[:r.depth])
+    lo, hi = ctrl.a_min, ctrl.a_max  # the same vehicle in both
 
-    def bang_bang(plan: tuple[list[float], float, float]) -> bool:
-        U, lo, hi = plan
+    def bang_bang(U: list[float]) -> bool:
         return min(U) <= lo + 1e-6 and max(U) >= hi - 1e-6
 
     assert shipped.weights.M == 100.0 and shipped.weights.node_weight == "per_depth"
-    assert bang_bang(plans["M1000"]) and plans["M1000"][0][0] <= plans["M1000"][1] + 1e-6
-    assert not bang_bang(plans["shipped"]) and plans["shipped"][0][0] >= plans["shipped"][1] + 1.0
+    assert bang_bang(plans["M1000"]) and plans["M1000"][0] <= lo + 1e-6
+    assert not bang_bang(plans["shipped"]) and plans["shipped"][0] >= lo + 1.0

@@ -40,6 +40,7 @@ import can_dbc
 from can_dbc import AccelCommand, Mode, NodeHeartbeat, VehiclePosition
 from sdhl_runtime.config import SdhlConfig
 from sdhl_runtime.errors import ConfigError
+from sdhl_runtime.runner import histogram_bucket, histogram_labels
 
 from ..traffic.metrics import summarize
 from ..traffic.vehicles import FOLLOWER_EMERGENCY_DECEL
@@ -104,17 +105,11 @@ class FollowerLink:
         self.commanded += 1
         if latency_ns > late_ns:
             self.late += 1
-        ms = latency_ns / 1e6
-        for i, edge in enumerate(LATENCY_EDGES_MS):
-            if ms <= edge:
-                self.histogram[i] += 1
-                break
-        else:
-            self.histogram[-1] += 1
+        self.histogram[histogram_bucket(latency_ns / 1e6, LATENCY_EDGES_MS)] += 1
 
     def summary(self) -> dict[str, Any]:
         xs = np.array(self.latencies_ns, dtype=float) / 1e6
-        labels = [f"<={e}ms" for e in LATENCY_EDGES_MS] + [f">{LATENCY_EDGES_MS[-1]}ms"]
+        labels = histogram_labels(LATENCY_EDGES_MS, "ms")
 
         def pct(q: float) -> float | None:
             return float(np.percentile(xs, q)) if xs.size else None
