@@ -14,7 +14,9 @@
  *   - the noise: sigma0^2 is the forgetting mean of the squared 1 s-ahead errors of the leader's speed and radar
  *     gap against the tree's own prediction (INFO_PRED_* of the step), each divided by the variance the tree gave
  *     per unit sigma0 (with Gauss-Hermite branching the tree's spread is proportional to sigma0), also
- *     regularised towards the prior; so sigma0 calibrates the distribution the controller plans against;
+ *     regularised towards the prior; so sigma0 calibrates the distribution the controller plans against. The
+ *     background HV's share of the gap's variance (HV_GAP_VAR, driver.sigma_hv) does not scale with sigma0: it is
+ *     taken out of the gap's spread and, as its expectation, out of the gap's squared error;
  *   - every parameter is clamped to the bounds of the options.
  * Nothing is allocated; the caller passes ${prefix}_adapt_size() bytes, set up by ${prefix}_adapt_init. */
 #include <math.h>
@@ -30,6 +32,8 @@
 #define RING PRED_STEPS
 
 static const double DT = $dt;
+/* the HV's share of the variance of the predicted gap (solver.h's HV_GAP_VAR): it does not scale with sigma0 */
+static const double HV_GAP_VAR = $hv_gap_var;
 /* the per-sample information of a typical regressor: u ~ 0.5, v ~ 10 m/s, r ~ 1 m/s, a ~ 0.5 m/s^2 */
 static const double TYPICAL[4] = {0.25, 100.0, 1.0, 0.25};
 
@@ -179,15 +183,22 @@ int ${prefix}_adapt_update(void *workspace, double *in, const double *prev_info)
         f[0] = usable ? prev_info[INFO_PRED_V] : 0.0;
         f[1] = usable ? (prev_info[INFO_PRED_SD_V] / used) * (prev_info[INFO_PRED_SD_V] / used) : 0.0;
         f[2] = usable ? prev_info[INFO_PRED_GAP] : 0.0;
-        f[3] = usable ? (prev_info[INFO_PRED_SD_GAP] / used) * (prev_info[INFO_PRED_SD_GAP] / used) : 0.0;
+        if (HV_GAP_VAR > 0.0) { /* the tree's own share of the gap's variance */
+            double tree_var = prev_info[INFO_PRED_SD_GAP] * prev_info[INFO_PRED_SD_GAP] - HV_GAP_VAR;
+            f[3] = usable && tree_var > 0.0 ? tree_var / (used * used) : 0.0;
+        } else {
+            f[3] = usable ? (prev_info[INFO_PRED_SD_GAP] / used) * (prev_info[INFO_PRED_SD_GAP] / used) : 0.0;
+        }
         e->ring_n += 1;
         /* 2. the forecast made PRED_STEPS steps ago, against this sample */
         if (e->ring_n == PRED_STEPS) { /* the oldest, made PRED_STEPS steps ago, predicts this sample */
             const double *g = e->ring[e->ring_head];
             if (g[1] > 0.0 && g[3] > 0.0) {
-                double zv = (v - g[0]) * (v - g[0]) / g[1], zs = (s - g[2]) * (s - g[2]) / g[3];
+                /* the gap's squared error less the HV's expected share: unbiased for sigma0^2 times g[3] */
+                double zv = (v - g[0]) * (v - g[0]) / g[1], zs = ((s - g[2]) * (s - g[2]) - HV_GAP_VAR) / g[3];
                 double z2 = 0.5 * ((zv < o[ADAPT_OPT_Z2_CAP] ? zv : o[ADAPT_OPT_Z2_CAP])
-                                   + (zs < o[ADAPT_OPT_Z2_CAP] ? zs : o[ADAPT_OPT_Z2_CAP]));
+                                   + (zs < o[ADAPT_OPT_Z2_CAP] ? (zs > -o[ADAPT_OPT_Z2_CAP] ? zs : -o[ADAPT_OPT_Z2_CAP])
+                                                                : o[ADAPT_OPT_Z2_CAP]));
                 e->S = e->rho * e->S + (1.0 - e->rho) * n0 * sig0 * sig0 + z2;
                 e->N = e->rho * e->N + (1.0 - e->rho) * n0 + 1.0;
                 e->scored += 1.0;
@@ -234,7 +245,7 @@ int ${prefix}_adapt_update(void *workspace, double *in, const double *prev_info)
         double th[NP];
         if (solve_spd(e->R, e->b, th) == 0) params_of(e, th);
     }
-    e->cur[DRV_SIGMA0] = clampd_(sqrt(e->S / e->N), o[ADAPT_OPT_SIGMA0_LO], o[ADAPT_OPT_SIGMA0_HI]);
+    e->cur[DRV_SIGMA0] = clampd_(sqrt(e->S > 0.0 ? e->S / e->N : 0.0), o[ADAPT_OPT_SIGMA0_LO], o[ADAPT_OPT_SIGMA0_HI]);
     e->have_prev = 1;
     e->prev[0] = v;
     e->prev[1] = a;

@@ -21,7 +21,7 @@ import numpy as np
 
 from sdhl_runtime import config as _config
 from sdhl_runtime.config import BRANCHINGS, GENERATOR_VERSION, ISO15622_ENVELOPE, LIMITS, SdhlConfig, spec_hash
-from sdhl_runtime.driver_model import gauss_hermite
+from sdhl_runtime.driver_model import gauss_hermite, hv_gap_variance
 from sdhl_runtime.errors import InternalError
 
 from sdhl_runtime.solver import PRED_HORIZON_S
@@ -48,6 +48,13 @@ CFLAGS = ("-O3", "-std=gnu99", "-fPIC", "-shared", "-Wall", "-Wextra", "-Wconver
 
 def _c_list(values) -> str:
     return ", ".join(repr(float(v)) for v in values)
+
+
+def hv_gap_var(config: SdhlConfig) -> float:
+    """HV_GAP_VAR of the generated code: the background HV's share of the variance of the leader's radar gap
+    PRED_HORIZON_S ahead (``driver.sigma_hv``; 0 for the paper's model)."""
+    dt = config.vehicle.dt
+    return config.driver.sigma_hv**2 * hv_gap_variance(round(PRED_HORIZON_S / dt), dt)
 
 
 def generate_sources(config: SdhlConfig) -> dict[str, str]:
@@ -85,6 +92,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         s_c=repr(d.s_c),
         alpha=repr(d.alpha),
         sigma0=repr(d.sigma0),
+        hv_gap_var=repr(hv_gap_var(config)),
         lam=repr(d.lam),
         tau_r=repr(d.tau_r),
         Q=_c_list(w.Q),
@@ -107,7 +115,8 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         generator_version=GENERATOR_VERSION, spec_hash=spec_hash(config), prefix=prefix)
     adapt = Template(ADAPT_TEMPLATE.read_text()).substitute(
         generator_version=GENERATOR_VERSION, spec_hash=spec_hash(config), prefix=prefix,
-        model_id=_config.MODELS.index(d.model), dt=repr(v.dt), pred_steps=round(PRED_HORIZON_S / v.dt))
+        model_id=_config.MODELS.index(d.model), dt=repr(v.dt), pred_steps=round(PRED_HORIZON_S / v.dt),
+        hv_gap_var=repr(hv_gap_var(config)))
     return {
         # CasADi's fixed calling convention passes work arrays this function does not need
         f"{prefix}_condense.c": banner + '#pragma GCC diagnostic ignored "-Wunused-parameter"\n' + cond_c,

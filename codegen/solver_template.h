@@ -60,6 +60,9 @@
 #define PER_DEPTH $per_depth
 
 static const SDHL_SHARED double DT = $dt;
+/* variance of the leader's radar gap PRED_STEPS ahead from the background HV's own motion, sigma_hv^2 times
+ * driver_model.hv_gap_variance (0: none). The tree holds the HV at its speed; this enters INFO_PRED_SD_GAP only. */
+static const SDHL_SHARED double HV_GAP_VAR = $hv_gap_var;
 static const SDHL_SHARED double AMIN = $a_min;
 static const SDHL_SHARED double AMAX = $a_max;
 /* Limits profile of the command (the QP's box): 0 "paper", [AMIN, AMAX] at every speed; 1 "iso15622", ISO 15622's

@@ -240,7 +240,8 @@ void grow_tree(ws_t *w, const double *in) {
 /* The tree's leader PRED_STEPS ahead: each node at that depth with its realisation probability, each shallower
  * one with its residual mass (its probability minus its children's), moved on from its depth with its leader
  * acceleration held (the speed stopping at 0) and the background HV at its current speed; out = mean and
- * standard deviation of the speed and of the radar gap of that mixture (hil_sim.metrics.tree_prediction). */
+ * standard deviation of the speed and of the radar gap of that mixture, the gap's with the HV's own motion
+ * (HV_GAP_VAR) added (hil_sim.metrics.tree_prediction). */
 void predict_leader(ws_t *w, double *out) {
     double *csum = w->pred_csum;
     double sw = 0.0, mv = 0.0, mg = 0.0, vv = 0.0, vg = 0.0;
@@ -270,5 +271,6 @@ void predict_leader(ws_t *w, double *out) {
     out[0] = mv;
     out[1] = sw > 0.0 && vv > 0.0 ? sqrt(vv / sw) : 0.0;
     out[2] = mg;
-    out[3] = sw > 0.0 && vg > 0.0 ? sqrt(vg / sw) : 0.0;
+    /* the HV's own motion is independent of the leader's branches: its variance adds (HV_GAP_VAR) */
+    out[3] = sqrt((sw > 0.0 && vg > 0.0 ? vg / sw : 0.0) + HV_GAP_VAR);
 }

@@ -103,10 +103,15 @@ class DriverModel:
     tau_r: float = 1.0  # s, relaxation time of the acceleration towards its target (ou_fvdm)
     branching: str = "paper"  # one of BRANCHINGS
     branches: int = 3  # Gauss-Hermite points per branching ("gauss_hermite")
+    # m/s^1.5: the background HV's own motion, a random walk of its speed (variance sigma_hv^2 t). The tree holds
+    # the HV at its speed, so this enters only the spread of the leader's predicted radar gap (INFO_PRED_SD_GAP,
+    # driver_model.hv_gap_variance) and the estimator's reading of it, never the plan; 0 (the paper) leaves both out
+    sigma_hv: float = 0.0
 
     def __post_init__(self) -> None:
         for name, region in DRIVER_SCHEMA:
             _REGION_CHECKS[region](f"driver.{name}", getattr(self, name))
+        non_negative_number("driver.sigma_hv", self.sigma_hv)
         _check_int("driver.intervals", self.intervals, 1, 64)
         if self.model not in MODELS:
             raise ConfigError("driver.model", f"must be one of {', '.join(MODELS)}, got {self.model!r}")
@@ -326,6 +331,7 @@ class SdhlConfig:
                 "tau_r": d.tau_r,
                 "branching": d.branching,
                 "branches": d.branches,
+                "sigma_hv": d.sigma_hv,
             },
         }
 

@@ -27,6 +27,15 @@ MASS_FLOOR = 1e-250
 SIGMA_FLOOR = 1e-12
 
 
+def hv_gap_variance(steps: int, dt: float) -> float:
+    """Variance of the leader's radar gap ``steps`` periods ahead per unit ``sigma_hv^2`` from the background HV's
+    own motion: its speed a random walk ``v_HV(k+1) = v_HV(k) + sigma_hv sqrt(dt) eps`` from the measured one, the
+    gap moving with it as in the tree (``s(k+1) = s(k) + dt (v_HV(k) - v(k))``), so the HV's increments reach the
+    gap one period late: ``dt^3 * sum_{m=1}^{steps-1} m^2`` (about ``t^3/3``). Independent of the leader's
+    branches, it adds to the tree's own spread of the gap."""
+    return dt**3 * sum(m * m for m in range(1, steps))
+
+
 def optimal_velocity(model: DriverModel, s: float | np.ndarray) -> float | np.ndarray:
     """v_op(s), eq. 12."""
     return model.v0 / 2.0 * (np.tanh(np.asarray(s) / model.s_c - model.alpha) + math.tanh(model.alpha))

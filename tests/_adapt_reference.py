@@ -28,6 +28,7 @@ class Estimator:
     a_min: float = -5.0
     a_max: float = 3.0
     opt: Options = field(default_factory=Options)
+    hv_gap_var: float = 0.0  # the HV's share of the predicted gap's variance (not scaled by sigma0)
 
     def __post_init__(self) -> None:
         self.m = MODELS.index(self.model)
@@ -98,14 +99,16 @@ class Estimator:
             ok = prev_prediction is not None and self.prev[0] >= o.v_min and used > 0.0
             if ok:
                 mv, sv, mg, sg = prev_prediction
-                self.ring.append((mv, (sv / used) ** 2, mg, (sg / used) ** 2))
+                tree_var = sg * sg - self.hv_gap_var  # the tree's own share of the gap's variance
+                self.ring.append((mv, (sv / used) ** 2, mg, tree_var / used**2 if tree_var > 0.0 else 0.0))
             else:
                 self.ring.append((0.0, 0.0, 0.0, 0.0))
             # 2. the one made H steps ago, against this sample
             if len(self.ring) == self.H:
                 vh, varv, sh, vars_ = self.ring.pop(0)
                 if varv > 0.0 and vars_ > 0.0:
-                    z2 = 0.5 * (min((v - vh) ** 2 / varv, o.z2_cap) + min((s - sh) ** 2 / vars_, o.z2_cap))
+                    zs = ((s - sh) ** 2 - self.hv_gap_var) / vars_  # less the HV's expected share
+                    z2 = 0.5 * (min((v - vh) ** 2 / varv, o.z2_cap) + clamp(zs, -o.z2_cap, o.z2_cap))
                     self.S = self.rho * self.S + (1 - self.rho) * o.prior_samples * self.prior["sigma0"] ** 2 + z2
                     self.N = self.rho * self.N + (1 - self.rho) * o.prior_samples + 1.0
                     self.scored += 1
@@ -131,7 +134,7 @@ class Estimator:
                 self.frozen += 1
         # 4. the parameters
         p = self._params_of(np.linalg.solve(self.R, self.b)) if o.adapt_mean else dict(self.prior)
-        p["sigma0"] = clamp(math.sqrt(self.S / self.N), *o.sigma0)
+        p["sigma0"] = clamp(math.sqrt(max(self.S, 0.0) / self.N), *o.sigma0)
         self.params = p
         self.prev = x
         return p

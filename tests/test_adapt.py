@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from codegen.generate import hv_gap_var
 from codegen.reference import build_tree, node_qp, solve_reference
 from sdhl_runtime.adapt import AdaptOptions
 from sdhl_runtime.config import SdhlConfig, load_driver_params
@@ -32,13 +33,15 @@ def leader_input(v: float, a: float, s: float, r: float) -> ControllerInput:
 
 
 def simulated_leader(n: int, seed: int, tau_r: float = 1.2, sigma: float = 0.25, lam: float = 0.5,
-                     dt: float = 0.1) -> list[tuple[float, float, float, float]]:
-    """A leader following a speed-varying car ahead with OU-relaxed acceleration (not the calibrated driver)."""
+                     dt: float = 0.1, sigma_hv: float = 0.0) -> list[tuple[float, float, float, float]]:
+    """A leader following a speed-varying car ahead with OU-relaxed acceleration (not the calibrated driver); the
+    car ahead's speed also wanders (a mean-reverting random walk of step sd ``sigma_hv sqrt(dt)``)."""
     rng = np.random.default_rng(seed)
-    v, a, s = 12.0, 0.0, 25.0
+    v, a, s, wander = 12.0, 0.0, 25.0, 0.0
     out = []
     for k in range(n):
-        v_front = 12.0 + 4.0 * math.sin(2 * math.pi * k * dt / 40.0)
+        v_front = 12.0 + 4.0 * math.sin(2 * math.pi * k * dt / 40.0) + wander
+        wander = 0.995 * wander + sigma_hv * math.sqrt(dt) * float(rng.standard_normal())
         r = v_front - v
         out.append((v, a, s, r))
         target = 0.08 * (min(s, 40.0) - 1.2 * v) + lam * r
@@ -116,18 +119,19 @@ def _prior(ctrl: Controller) -> dict[str, float]:
 MEAN = AdaptOptions(adapt_mean=True)
 
 
-@pytest.mark.parametrize("model, options", [
-    ("ou_fvdm", AdaptOptions()),  # the default: sigma0 alone
-    ("ou_fvdm", MEAN),  # the mean dynamics and sigma0
-    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0, adapt_mean=True)),
-    ("fvdm", MEAN),
-    ("paper", MEAN),
+@pytest.mark.parametrize("model, options, sigma_hv", [
+    ("ou_fvdm", AdaptOptions(), 0.35),  # the default: sigma0 alone, with the HV's share of the gap's spread
+    ("ou_fvdm", AdaptOptions(), 0.0),  # without it
+    ("ou_fvdm", MEAN, 0.35),  # the mean dynamics and sigma0
+    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0, adapt_mean=True), 1.0),
+    ("fvdm", MEAN, 0.35),
+    ("paper", MEAN, 0.0),
 ])
-def test_compiled_estimator_equals_the_independent_reference(model, options):
-    config = CALIBRATED.with_driver(model=model) if model != "paper" else CALIBRATED.with_driver(
-        model="paper", lam=0.0)
+def test_compiled_estimator_equals_the_independent_reference(model, options, sigma_hv):
+    config = CALIBRATED.with_driver(model=model, sigma_hv=sigma_hv) if model != "paper" else CALIBRATED.with_driver(
+        model="paper", lam=0.0, sigma_hv=sigma_hv)
     ctrl = _adaptive(config, options)
-    ref = Estimator(model, _prior(ctrl), opt=options)
+    ref = Estimator(model, _prior(ctrl), opt=options, hv_gap_var=hv_gap_var(config))
     samples = simulated_leader(900, seed=4)
     # a standstill stretch and a gap in the samples are part of the sequence
     samples[300:360] = [(0.0, 0.0, 4.0, 0.0)] * 60
@@ -178,6 +182,21 @@ def test_learns_a_noisier_driver_and_forgets_it_after_a_reset():
     ctrl.reset_adaptation()
     assert ctrl.driver == ctrl.default_driver
     assert ctrl.estimator.state()["updates"] == 0
+
+
+def test_the_hvs_own_motion_is_not_learnt_as_the_drivers_noise():
+    """Behind a car whose speed wanders, the gap's 1 s errors carry that car's motion. With ``sigma_hv`` in the
+    prediction the estimator takes the HV's expected share out of them and learns a smaller sigma0; without it,
+    the HV's motion is blamed on the driver."""
+    samples = simulated_leader(1500, seed=6, sigma=0.15, sigma_hv=0.8)
+    learnt = {}
+    for sigma_hv in (0.0, 0.8):
+        ctrl = _adaptive(CALIBRATED.with_driver(sigma_hv=sigma_hv))
+        for x in samples:
+            assert ctrl.step(leader_input(*x)).ok
+        learnt[sigma_hv] = dict(zip(DRIVER_PARAMS, ctrl.driver))["sigma0"]
+    # (measured: 0.53 without, 0.31 with; the rest above the simulated 0.15 is the calibrated mean's mismatch)
+    assert learnt[0.8] < 0.7 * learnt[0.0], learnt
 
 
 def test_frozen_at_standstill_and_constant_speed_then_fades_to_the_prior():
@@ -268,7 +287,7 @@ def test_on_a_recorded_driver_the_estimator_equals_the_reference(options):
 
     p = load_pairs([DATA / "ngsim_i80_precise_pairs.csv"], [50])[0]
     ctrl = _adaptive(options=options)
-    ref = Estimator("ou_fvdm", _prior(ctrl), opt=options)
+    ref = Estimator("ou_fvdm", _prior(ctrl), opt=options, hv_gap_var=hv_gap_var(CALIBRATED))
     previous = None
     for k in range(p.n):
         x = (p.v_follower[k], p.a_follower[k], p.gap[k], p.v_leader[k] - p.v_follower[k])
@@ -280,8 +299,9 @@ def test_on_a_recorded_driver_the_estimator_equals_the_reference(options):
             assert got[name] == pytest.approx(want[name], rel=1e-9), (k, name)
 
 
-@pytest.mark.parametrize("config", [CALIBRATED, SdhlConfig(), CALIBRATED.with_controller("baseline")],
-                         ids=["calibrated", "paper", "baseline"])
+@pytest.mark.parametrize("config", [CALIBRATED, SdhlConfig(), CALIBRATED.with_controller("baseline"),
+                                    CALIBRATED.with_driver(sigma_hv=0.0), SdhlConfig().with_driver(sigma_hv=0.5)],
+                         ids=["calibrated", "paper", "baseline", "calibrated-without-hv", "paper-with-hv"])
 def test_the_steps_leader_prediction_equals_the_tree_mixture_reference(config):
     """INFO_PRED_*: the tree's leader 1 s ahead, computed in the step, against hil_sim.metrics.tree_prediction on
     the tree the step returns."""
@@ -291,7 +311,7 @@ def test_the_steps_leader_prediction_equals_the_tree_mixture_reference(config):
     for s in [*STATES[:120], leader_input(0.0, 0.0, 3.0, 0.0), leader_input(8.0, -4.0, 6.0, -3.0)]:
         r = ctrl.step(s)
         mv, sv, mg, sg, _ = tree_prediction(ctrl.tree(), 10, config.vehicle.dt, s.v_leader + s.leader_range_rate,
-                                            s.a_leader)
+                                            s.a_leader, hv_gap_var=hv_gap_var(config))
         # (a point mass: both spreads are rounding noise, far below the scores' 0.01 floor)
         np.testing.assert_allclose(r.prediction, (mv, sv, mg, sg), rtol=1e-9, atol=1e-7)
 

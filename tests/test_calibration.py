@@ -7,6 +7,7 @@ oscillates (two sines, different means per pair so that the gaps span the optima
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -538,6 +539,8 @@ def test_family_recovers_the_parameters_of_the_model_that_made_the_data(truth: D
     assert got["beta"] == pytest.approx(truth.beta, rel=0.35)
     if truth.model == "ou_fvdm":
         assert got["tau_r"] == pytest.approx(truth.tau_r, rel=0.2)
+    # the HV drove at a constant speed: the fit finds no HV motion (sigma_hv at its lower bound, 0.005)
+    assert got["sigma_hv"] < 0.02
     # the curve itself: the fitted optimal velocity at the gaps the data visited
     gaps = np.linspace(np.percentile(st.s, 10), np.percentile(st.s, 90), 20)
     fitted = DriverModel(v0=got["v0"], s_c=got["s_c"], alpha=got["alpha"])
@@ -551,21 +554,26 @@ def test_family_recovers_the_parameters_of_the_model_that_made_the_data(truth: D
 
 def _monte_carlo(model: DriverModel, v: float, s: float, a: float, v_hv: float, n: int, k: int,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """k-step-ahead samples of (v, s) of the tree's recursion, drawn with the scalar branch_moments."""
+    """k-step-ahead samples of (v, s) of the tree's recursion, drawn with the scalar branch_moments; the gap moves
+    with the HV's speed, a random walk of step sd ``sigma_hv sqrt(dt)`` the leader's model does not see (it is
+    held at ``v_hv``, as in the tree)."""
     vs, ss = np.empty(n), np.empty(n)
     for i in range(n):
-        vi, si, ai = v, s, a
+        vi, si, ai, hv = v, s, a, v_hv
         for _ in range(k):
             mean, sd = branch_moments(model, vi, si, DT, ai, v_hv - vi, -5.0, 3.0)
             ai = mean + sd * rng.normal()
-            si = si + DT * (v_hv - vi)
+            si = si + DT * (hv - vi)
             vi = max(vi + DT * ai, 0.0)
+            hv = hv + model.sigma_hv * math.sqrt(DT) * rng.normal()
         vs[i], ss[i] = vi, si
     return vs, ss
 
 
 @pytest.mark.parametrize("model", [FVDM_TRUE, OU_TRUE, DriverModel(v0=22.0, beta=0.4, s_c=8.0, alpha=2.0,
-                                                                   sigma0=0.3)], ids=["fvdm", "ou_fvdm", "paper"])
+                                                                   sigma0=0.3),
+                                   dataclasses.replace(OU_TRUE, sigma_hv=0.4)],
+                         ids=["fvdm", "ou_fvdm", "paper", "ou_fvdm-with-hv"])
 def test_predictive_moments_match_a_monte_carlo_of_the_same_model(model: DriverModel) -> None:
     rng = np.random.default_rng(11)
     states = [(10.0, _equilibrium_gap(model, 10.0) + 3.0, 0.4, 11.0), (15.0, _equilibrium_gap(model, 15.0) - 4.0,

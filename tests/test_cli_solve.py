@@ -140,7 +140,7 @@ def test_params_file_sets_model_branching_and_cvar_risk(tmp_path):
     sdhl solve's params."""
     params = tmp_path / "p.json"
     params.write_text(json.dumps({"driver": {"model": "ou_fvdm", "lam": 0.3, "tau_r": 1.2, "sigma0": 1.5,
-                                             "branching": "gauss_hermite", "branches": 3},
+                                             "branching": "gauss_hermite", "branches": 3, "sigma_hv": 0.3},
                                   "risk": "cvar", "cvar_alpha": 0.8}))
     state = tmp_path / "s.json"
     state.write_text(json.dumps(STATE))
@@ -155,11 +155,14 @@ def test_params_file_sets_model_branching_and_cvar_risk(tmp_path):
     got = json.loads(out.stdout)
     assert got["params"]["risk"] == "cvar" and got["params"]["cvar_alpha"] == 0.8
     assert got["params"]["driver"]["model"] == "ou_fvdm" and got["params"]["driver"]["branching"] == "gauss_hermite"
+    assert got["params"]["driver"]["sigma_hv"] == 0.3
     assert got["status"] == "ok"
     bad = tmp_path / "bad.json"
-    bad.write_text(json.dumps({"driver": {"model": "idm"}}))
-    out = sdhl("solve", "--state", str(state), "--driver-params", str(bad), "--json")
-    assert out.returncode == 2 and "driver.model" in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    for driver, field in (({"model": "idm"}, "driver.model"), ({"sigma_hv": -0.1}, "driver.sigma_hv"),
+                          ({"sigma_hv": "x"}, "driver.sigma_hv")):
+        bad.write_text(json.dumps({"driver": driver}))
+        out = sdhl("solve", "--state", str(state), "--driver-params", str(bad), "--json")
+        assert out.returncode == 2 and field in out.stderr and len(out.stderr.strip().splitlines()) == 1
 
 
 def test_params_file_sets_cost_weights_and_refuses_unknown_ones(tmp_path):

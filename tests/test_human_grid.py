@@ -300,6 +300,11 @@ def test_tree_prediction_matches_an_independent_mixture() -> None:
              "v_leader": [10.0, 10.03, 10.06], "radar_gap": [20.0, 20.0, 20.0]}
     mv, sv, mg, sg, _ = tree_prediction(chain, 2, 0.1, 10.0, 0.3)
     assert (mv, mg) == (10.06, 20.0) and sv == 0.0 and sg == 0.0
+    # the HV's own motion widens the gap only, and adds to the tree's spread as an independent variance
+    assert tree_prediction(chain, 2, 0.1, 10.0, 0.3, hv_gap_var=0.04)[:4] == (10.06, 0.0, 20.0, 0.2)
+    got = tree_prediction(HAND_TREE, 10, 0.1, v_background=2.3, a_leader_now=0.7, hv_gap_var=0.09)
+    ref = _reference_prediction(HAND_TREE, 10, 0.1, 2.3, 0.7)
+    np.testing.assert_allclose(got[:4], (ref[0], ref[1], ref[2], math.sqrt(ref[3] ** 2 + 0.09)), rtol=0, atol=2e-5)
 
 
 def test_gaussian_scores_match_scipy() -> None:

@@ -1,15 +1,18 @@
 """The family of leader models fitted and compared on their multi-step predictive distribution (issue 11).
 
 Every model is what the controller's tree represents: from the measured state of the leader (speed ``v``,
-radar gap ``s``, acceleration ``a``) and the speed ``v_HV`` of the vehicle ahead, held constant, the leader's
-next acceleration is ``N(mean, sigma0^2 v dt)`` with the mean of :func:`sdhl_runtime.driver_model.branch_moments`
-(clipped to ``[a_min, a_max]``, where the tree's branch values lie), and along the horizon
+radar gap ``s``, acceleration ``a``) and the speed ``v_HV`` of the vehicle ahead, which the leader's model holds
+constant, the leader's next acceleration is ``N(mean, sigma0^2 v dt)`` with the mean of
+:func:`sdhl_runtime.driver_model.branch_moments` (clipped to ``[a_min, a_max]``, where the tree's branch values
+lie), and along the horizon
 
 ``a' = mean(v, s, a, v_HV - v) + sigma0 sqrt(v dt) eps``,  ``s' = s + dt (v_HV - v)``,  ``v' = max(v + dt a', 0)``
 
-(the order of :func:`codegen.reference.build_tree`: the gap moves with the parent's speed). The predictive
-distribution of ``(v_k, s_k)``, ``k = 1..K``, is propagated by moments: the mean by the deterministic recursion,
-the covariance of ``(v, s, a)`` by the Jacobian of that recursion plus the one-step noise (an extended Kalman
+(the order of :func:`codegen.reference.build_tree`: the gap moves with the parent's speed). The HV's own motion,
+a random walk of its speed of intensity ``sigma_hv`` that the tree does not branch on, adds
+``sigma_hv^2 hv_gap_variance(k)`` to the gap's variance, independent of the leader (every model has it). The
+predictive distribution of ``(v_k, s_k)``, ``k = 1..K``, is propagated by moments: the mean by the deterministic
+recursion, the covariance of ``(v, s, a)`` by the Jacobian of that recursion plus the one-step noise (an extended Kalman
 prediction without updates). The tree itself is a discrete (Gauss-Hermite) approximation of the same
 Gaussian recursion; tests compare these moments with a Monte Carlo simulation of the model.
 
@@ -37,6 +40,7 @@ from scipy.signal import savgol_coeffs
 from scipy.stats import norm
 
 from sdhl_runtime.config import MODELS, DriverModel
+from sdhl_runtime.driver_model import hv_gap_variance
 from sdhl_runtime.errors import ConfigError
 
 from ..jobs import progress_bar
@@ -49,17 +53,17 @@ A_MIN, A_MAX = -5.0, 3.0  # the controller's input bounds (config.vehicle), wher
 # Search box of every parameter (unit-box coordinates for the optimiser). Log-scaled ones are marked.
 BOUNDS: dict[str, tuple[float, float]] = {
     "v0": (5.0, 60.0), "beta": (0.005, 8.0), "s_c": (0.5, 60.0), "alpha": (0.0, 8.0),
-    "lam": (0.0, 5.0), "tau_r": (0.1, 20.0), "sigma0": (0.01, 10.0),
+    "lam": (0.0, 5.0), "tau_r": (0.1, 20.0), "sigma0": (0.01, 10.0), "sigma_hv": (0.005, 5.0),
 }
-LOG_SCALED = {"beta", "tau_r", "sigma0"}
+LOG_SCALED = {"beta", "tau_r", "sigma0", "sigma_hv"}
 PARAMS: dict[str, tuple[str, ...]] = {
-    "paper": ("v0", "beta", "s_c", "alpha", "sigma0"),
-    "fvdm": ("v0", "beta", "s_c", "alpha", "lam", "sigma0"),
-    "ou_fvdm": ("v0", "beta", "s_c", "alpha", "lam", "tau_r", "sigma0"),
-    FLOOR: ("sigma0",),
+    "paper": ("v0", "beta", "s_c", "alpha", "sigma0", "sigma_hv"),
+    "fvdm": ("v0", "beta", "s_c", "alpha", "lam", "sigma0", "sigma_hv"),
+    "ou_fvdm": ("v0", "beta", "s_c", "alpha", "lam", "tau_r", "sigma0", "sigma_hv"),
+    FLOOR: ("sigma0", "sigma_hv"),
 }
 START: dict[str, float] = {"v0": 19.65, "beta": 0.5, "s_c": 5.38, "alpha": 2.66, "lam": 0.5, "tau_r": 1.0,
-                           "sigma0": 0.5}
+                           "sigma0": 0.5, "sigma_hv": 0.005}
 # Where L-BFGS-B starts, per model (the best of the starts is kept). ou_fvdm also starts at a slow relaxation
 # (tau_r = 2 s, a weak OVM term): from the generic start alone it stops in a worse local optimum with tau_r at
 # its upper bound (docs/calibration.md).
@@ -80,11 +84,13 @@ class FamilySettings:
     stride: int = 10  # samples between prediction starts (1 s; `--model all` takes ~4 min on 2 idle cores)
     v_min: float = 1.0  # m/s: starts below are left out (the model's spread vanishes at standstill)
     accel_window_s: float = 0.5  # causal estimate of the measured acceleration at a start
-    # Measurement-noise floors of the predictive distribution of the *recorded* values, of the order of GNSS
-    # Doppler speed and GNSS/video gap noise; without them the one-step gap (deterministic in the model) and
-    # artefacts of the records dominate the likelihood (docs/calibration.md: 0.02/0.02 gives degenerate fits).
+    # Measurement-noise floors of the predictive distribution of the *recorded* values; without them the one-step
+    # gap (deterministic in the model) and artefacts of the records dominate the likelihood (docs/calibration.md:
+    # 0.02/0.02 without the HV's motion gave degenerate fits). The recorded gap's one-step residual is 3-4 mm (the
+    # records are smoothed); 0.03 m, three steps of the CAN resolution, leaves the spread from 0.3 s on to the
+    # model (0.10 m, the earlier floor, alone exceeded the 0.5 s gap error and over-covered it: docs/calibration.md)
     obs_sd_v: float = 0.05  # m/s
-    obs_sd_s: float = 0.10  # m
+    obs_sd_s: float = 0.03  # m
     maxiter: int = 60
     progress: bool = True
 
@@ -184,6 +190,7 @@ def predict(kind: str, values: dict[str, np.ndarray], st: Starts, horizon: int, 
     """Moment propagation of the model ``kind`` for parameter sets ``values`` (each name -> (M,) array) from
     every start of ``st``; see the module docstring."""
     sig2 = _col(values, "sigma0", 0.3) ** 2
+    hv2 = _col(values, "sigma_hv", 0.0) ** 2
     m = sig2.shape[0]
     n = st.n
     shape = (max(m, max((v.shape[0] for v in values.values()), default=1)), n)
@@ -237,7 +244,7 @@ def predict(kind: str, values: dict[str, np.ndarray], st: Starts, horizon: int, 
         s = s + dt * (v_hv - v)
         v = np.maximum(v + dt * mean, 0.0)
         a = mean
-        for arr, val in zip(out, (v, s, pvv, pss, pvs)):
+        for arr, val in zip(out, (v, s, pvv, pss + hv2 * hv_gap_variance(k + 1, dt), pvs)):
             arr[k] = val
     return Moments(*out)
 
@@ -303,7 +310,9 @@ class Space:
         return {n: (np.exp(u[:, i]) if n in LOG_SCALED else u[:, i]) for i, n in enumerate(self.names)}
 
     def z(self, values: dict[str, float]) -> np.ndarray:
-        u = np.array([self._t(n, values[n]) for n in self.names])
+        """Unit-box coordinates of ``values``; a value outside its box is taken at the box's edge (sigma_hv = 0,
+        no HV motion, at its lower bound)."""
+        u = np.array([self._t(n, min(max(values[n], BOUNDS[n][0]), BOUNDS[n][1])) for n in self.names])
         return np.clip((u - self.lo) / (self.hi - self.lo), 0.0, 1.0)
 
 
@@ -351,7 +360,7 @@ def driver_of(kind: str, params: dict[str, float], base: DriverModel | None = No
     base = base or DriverModel()
     keep = {k: v for k, v in params.items() if k in PARAMS[kind]}
     return DriverModel(**{**{f: getattr(base, f) for f in ("v0", "beta", "s_c", "alpha", "sigma0", "intervals",
-                                                            "lam", "tau_r", "branching", "branches")},
+                                                            "lam", "tau_r", "branching", "branches", "sigma_hv")},
                           **keep, "model": kind})
 
 

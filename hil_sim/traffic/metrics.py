@@ -346,7 +346,7 @@ Z90 = 1.6448536269514722  # Phi^-1(0.95)
 
 
 def tree_prediction(tree: Mapping[str, Sequence[float]], steps: int, dt: float, v_background: float,
-                    a_leader_now: float) -> tuple[float, float, float, float, int]:
+                    a_leader_now: float, hv_gap_var: float = 0.0) -> tuple[float, float, float, float, int]:
     """The leader's speed and radar gap ``steps * dt`` ahead as the scenario tree represents them:
     ``(mean_v, sd_v, mean_gap, sd_gap, deepest_depth)``.
 
@@ -356,7 +356,9 @@ def tree_prediction(tree: Mapping[str, Sequence[float]], steps: int, dt: float, 
     to ``steps`` with its leader acceleration held (the transition into it; the measured one at the root), the
     speed stopping at 0, and the background HV at its current speed ``v_background`` (as in the prediction). The
     masses telescope to the root's probability 1, so every branch of the tree counts once. Nodes deeper than
-    ``steps`` are not used. The mixture is summarised by its mean and standard deviation (moment matching).
+    ``steps`` are not used. The mixture is summarised by its mean and standard deviation (moment matching);
+    ``hv_gap_var``, the variance the HV's own motion adds to the gap (independent of the leader's branches, see
+    :func:`sdhl_runtime.driver_model.hv_gap_variance`), is added to the gap's.
     """
     parent = np.asarray(tree["parent"], dtype=np.int64)
     depth = np.asarray(tree["depth"], dtype=np.int64)
@@ -386,7 +388,7 @@ def tree_prediction(tree: Mapping[str, Sequence[float]], steps: int, dt: float, 
     mv = float(w @ v_end)
     mg = float(w @ gap_end)
     sv = math.sqrt(max(float(w @ (v_end - mv) ** 2), 0.0))
-    sg = math.sqrt(max(float(w @ (gap_end - mg) ** 2), 0.0))
+    sg = math.sqrt(max(float(w @ (gap_end - mg) ** 2), 0.0) + hv_gap_var)
     return mv, sv, mg, sg, int(depth.max())
 
 
