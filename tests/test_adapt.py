@@ -41,7 +41,8 @@ def simulated_leader(n: int, seed: int, tau_r: float = 1.2, sigma: float = 0.25,
     out = []
     for k in range(n):
         v_front = 12.0 + 4.0 * math.sin(2 * math.pi * k * dt / 40.0) + wander
-        wander = 0.995 * wander + sigma_hv * math.sqrt(dt) * float(rng.standard_normal())
+        if sigma_hv > 0.0:  # (no draw otherwise: the leader's own noise stays the same stream)
+            wander = 0.995 * wander + sigma_hv * math.sqrt(dt) * float(rng.standard_normal())
         r = v_front - v
         out.append((v, a, s, r))
         target = 0.08 * (min(s, 40.0) - 1.2 * v) + lam * r
