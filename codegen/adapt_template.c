@@ -14,9 +14,9 @@
  *   - the noise: sigma0^2 is the forgetting mean of the squared 1 s-ahead errors of the leader's speed and radar
  *     gap against the tree's own prediction (INFO_PRED_* of the step), each divided by the variance the tree gave
  *     per unit sigma0 (with Gauss-Hermite branching the tree's spread is proportional to sigma0), also
- *     regularised towards the prior; so sigma0 calibrates the distribution the controller plans against. The
- *     background HV's share of the gap's variance (HV_GAP_VAR, driver.sigma_hv) does not scale with sigma0: it is
- *     taken out of the gap's spread and, as its expectation, out of the gap's squared error;
+ *     regularised towards the prior; so sigma0 calibrates the distribution the controller plans against. With
+ *     the background HV's own motion in the prediction (HV_GAP_VAR > 0, driver.sigma_hv), which does not scale
+ *     with sigma0 and dominates the gap's 1 s spread, sigma0 is scored on the speed alone;
  *   - every parameter is clamped to the bounds of the options.
  * Nothing is allocated; the caller passes ${prefix}_adapt_size() bytes, set up by ${prefix}_adapt_init. */
 #include <math.h>
@@ -193,12 +193,13 @@ int ${prefix}_adapt_update(void *workspace, double *in, const double *prev_info)
         /* 2. the forecast made PRED_STEPS steps ago, against this sample */
         if (e->ring_n == PRED_STEPS) { /* the oldest, made PRED_STEPS steps ago, predicts this sample */
             const double *g = e->ring[e->ring_head];
-            if (g[1] > 0.0 && g[3] > 0.0) {
-                /* the gap's squared error less the HV's expected share: unbiased for sigma0^2 times g[3] */
-                double zv = (v - g[0]) * (v - g[0]) / g[1], zs = ((s - g[2]) * (s - g[2]) - HV_GAP_VAR) / g[3];
-                double z2 = 0.5 * ((zv < o[ADAPT_OPT_Z2_CAP] ? zv : o[ADAPT_OPT_Z2_CAP])
-                                   + (zs < o[ADAPT_OPT_Z2_CAP] ? (zs > -o[ADAPT_OPT_Z2_CAP] ? zs : -o[ADAPT_OPT_Z2_CAP])
-                                                                : o[ADAPT_OPT_Z2_CAP]));
+            if (g[1] > 0.0 && (g[3] > 0.0 || HV_GAP_VAR > 0.0)) {
+                double zv = (v - g[0]) * (v - g[0]) / g[1], z2 = zv < o[ADAPT_OPT_Z2_CAP] ? zv : o[ADAPT_OPT_Z2_CAP];
+                /* with the HV's motion in the gap's spread, the gap says little about sigma0: the speed alone */
+                if (HV_GAP_VAR <= 0.0) {
+                    double zs = (s - g[2]) * (s - g[2]) / g[3];
+                    z2 = 0.5 * (z2 + (zs < o[ADAPT_OPT_Z2_CAP] ? zs : o[ADAPT_OPT_Z2_CAP]));
+                }
                 e->S = e->rho * e->S + (1.0 - e->rho) * n0 * sig0 * sig0 + z2;
                 e->N = e->rho * e->N + (1.0 - e->rho) * n0 + 1.0;
                 e->scored += 1.0;
@@ -245,7 +246,7 @@ int ${prefix}_adapt_update(void *workspace, double *in, const double *prev_info)
         double th[NP];
         if (solve_spd(e->R, e->b, th) == 0) params_of(e, th);
     }
-    e->cur[DRV_SIGMA0] = clampd_(sqrt(e->S > 0.0 ? e->S / e->N : 0.0), o[ADAPT_OPT_SIGMA0_LO], o[ADAPT_OPT_SIGMA0_HI]);
+    e->cur[DRV_SIGMA0] = clampd_(sqrt(e->S / e->N), o[ADAPT_OPT_SIGMA0_LO], o[ADAPT_OPT_SIGMA0_HI]);
     e->have_prev = 1;
     e->prev[0] = v;
     e->prev[1] = a;

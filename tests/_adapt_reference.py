@@ -106,9 +106,11 @@ class Estimator:
             # 2. the one made H steps ago, against this sample
             if len(self.ring) == self.H:
                 vh, varv, sh, vars_ = self.ring.pop(0)
-                if varv > 0.0 and vars_ > 0.0:
-                    zs = ((s - sh) ** 2 - self.hv_gap_var) / vars_  # less the HV's expected share
-                    z2 = 0.5 * (min((v - vh) ** 2 / varv, o.z2_cap) + clamp(zs, -o.z2_cap, o.z2_cap))
+                if varv > 0.0 and (vars_ > 0.0 or self.hv_gap_var > 0.0):
+                    if self.hv_gap_var > 0.0:  # the gap's spread is mostly the HV's: sigma0 from the speed alone
+                        z2 = min((v - vh) ** 2 / varv, o.z2_cap)
+                    else:
+                        z2 = 0.5 * (min((v - vh) ** 2 / varv, o.z2_cap) + min((s - sh) ** 2 / vars_, o.z2_cap))
                     self.S = self.rho * self.S + (1 - self.rho) * o.prior_samples * self.prior["sigma0"] ** 2 + z2
                     self.N = self.rho * self.N + (1 - self.rho) * o.prior_samples + 1.0
                     self.scored += 1
@@ -134,7 +136,7 @@ class Estimator:
                 self.frozen += 1
         # 4. the parameters
         p = self._params_of(np.linalg.solve(self.R, self.b)) if o.adapt_mean else dict(self.prior)
-        p["sigma0"] = clamp(math.sqrt(max(self.S, 0.0) / self.N), *o.sigma0)
+        p["sigma0"] = clamp(math.sqrt(self.S / self.N), *o.sigma0)
         self.params = p
         self.prev = x
         return p

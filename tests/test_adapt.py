@@ -187,8 +187,8 @@ def test_learns_a_noisier_driver_and_forgets_it_after_a_reset():
 
 def test_the_hvs_own_motion_is_not_learnt_as_the_drivers_noise():
     """Behind a car whose speed wanders, the gap's 1 s errors carry that car's motion. With ``sigma_hv`` in the
-    prediction the estimator takes the HV's expected share out of them and learns a smaller sigma0; without it,
-    the HV's motion is blamed on the driver."""
+    prediction the estimator scores sigma0 on the leader's speed alone and learns about the driver's own noise;
+    without it, the HV's motion is blamed on the driver."""
     samples = simulated_leader(1500, seed=6, sigma=0.15, sigma_hv=0.8)
     learnt = {}
     for sigma_hv in (0.0, 0.8):
@@ -196,8 +196,8 @@ def test_the_hvs_own_motion_is_not_learnt_as_the_drivers_noise():
         for x in samples:
             assert ctrl.step(leader_input(*x)).ok
         learnt[sigma_hv] = dict(zip(DRIVER_PARAMS, ctrl.driver))["sigma0"]
-    # (measured: 0.53 without, 0.31 with; the rest above the simulated 0.15 is the calibrated mean's mismatch)
-    assert learnt[0.8] < 0.7 * learnt[0.0], learnt
+    # (measured: 0.53 without, 0.18 with; the rest above the simulated 0.15 is the calibrated mean's mismatch)
+    assert learnt[0.8] < 0.5 * learnt[0.0] and learnt[0.8] < 1.5 * 0.15, learnt
 
 
 def test_frozen_at_standstill_and_constant_speed_then_fades_to_the_prior():
