@@ -183,12 +183,10 @@ int ${prefix}_adapt_update(void *workspace, double *in, const double *prev_info)
         f[0] = usable ? prev_info[INFO_PRED_V] : 0.0;
         f[1] = usable ? (prev_info[INFO_PRED_SD_V] / used) * (prev_info[INFO_PRED_SD_V] / used) : 0.0;
         f[2] = usable ? prev_info[INFO_PRED_GAP] : 0.0;
-        if (HV_GAP_VAR > 0.0) { /* the tree's own share of the gap's variance */
-            double tree_var = prev_info[INFO_PRED_SD_GAP] * prev_info[INFO_PRED_SD_GAP] - HV_GAP_VAR;
-            f[3] = usable && tree_var > 0.0 ? tree_var / (used * used) : 0.0;
-        } else {
-            f[3] = usable ? (prev_info[INFO_PRED_SD_GAP] / used) * (prev_info[INFO_PRED_SD_GAP] / used) : 0.0;
-        }
+        /* the tree's own share of the gap's variance (the HV's, HV_GAP_VAR, does not scale with sigma0) */
+        f[3] = usable ? (prev_info[INFO_PRED_SD_GAP] / used) * (prev_info[INFO_PRED_SD_GAP] / used)
+                            - HV_GAP_VAR / (used * used) : 0.0;
+        if (!(f[3] > 0.0)) f[3] = 0.0;
         e->ring_n += 1;
         /* 2. the forecast made PRED_STEPS steps ago, against this sample */
         if (e->ring_n == PRED_STEPS) { /* the oldest, made PRED_STEPS steps ago, predicts this sample */

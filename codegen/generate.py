@@ -69,6 +69,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
     if sz_iw > 64:
         raise InternalError(f"condense needs {sz_iw} integer work entries, the template has 64")
     v, w, d = config.vehicle, config.weights, config.driver
+    hv_var = repr(hv_gap_var(config))
     values = dict(
         generator_version=GENERATOR_VERSION,
         spec_hash=spec_hash(config),
@@ -92,7 +93,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         s_c=repr(d.s_c),
         alpha=repr(d.alpha),
         sigma0=repr(d.sigma0),
-        hv_gap_var=repr(hv_gap_var(config)),
+        hv_gap_var=hv_var,
         lam=repr(d.lam),
         tau_r=repr(d.tau_r),
         Q=_c_list(w.Q),
@@ -116,7 +117,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
     adapt = Template(ADAPT_TEMPLATE.read_text()).substitute(
         generator_version=GENERATOR_VERSION, spec_hash=spec_hash(config), prefix=prefix,
         model_id=_config.MODELS.index(d.model), dt=repr(v.dt), pred_steps=round(PRED_HORIZON_S / v.dt),
-        hv_gap_var=repr(hv_gap_var(config)))
+        hv_gap_var=hv_var)
     return {
         # CasADi's fixed calling convention passes work arrays this function does not need
         f"{prefix}_condense.c": banner + '#pragma GCC diagnostic ignored "-Wunused-parameter"\n' + cond_c,

@@ -33,7 +33,8 @@ def hv_gap_variance(steps: int, dt: float) -> float:
     gap moving with it as in the tree (``s(k+1) = s(k) + dt (v_HV(k) - v(k))``), so the HV's increments reach the
     gap one period late: ``dt^3 * sum_{m=1}^{steps-1} m^2`` (about ``t^3/3``). Independent of the leader's
     branches, it adds to the tree's own spread of the gap."""
-    return dt**3 * sum(m * m for m in range(1, steps))
+    n = max(steps - 1, 0)
+    return dt**3 * (n * (n + 1) * (2 * n + 1) // 6)
 
 
 def optimal_velocity(model: DriverModel, s: float | np.ndarray) -> float | np.ndarray:

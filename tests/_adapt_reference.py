@@ -99,8 +99,8 @@ class Estimator:
             ok = prev_prediction is not None and self.prev[0] >= o.v_min and used > 0.0
             if ok:
                 mv, sv, mg, sg = prev_prediction
-                tree_var = sg * sg - self.hv_gap_var  # the tree's own share of the gap's variance
-                self.ring.append((mv, (sv / used) ** 2, mg, tree_var / used**2 if tree_var > 0.0 else 0.0))
+                # the tree's own share of the gap's variance, per unit sigma0^2
+                self.ring.append((mv, (sv / used) ** 2, mg, max((sg / used) ** 2 - self.hv_gap_var / used**2, 0.0)))
             else:
                 self.ring.append((0.0, 0.0, 0.0, 0.0))
             # 2. the one made H steps ago, against this sample

@@ -27,6 +27,7 @@ over pairs (every pair scored once by the fit on the other folds).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -359,9 +360,7 @@ def driver_of(kind: str, params: dict[str, float], base: DriverModel | None = No
     """The DriverModel of a fitted family member (``const_accel`` has none)."""
     base = base or DriverModel()
     keep = {k: v for k, v in params.items() if k in PARAMS[kind]}
-    return DriverModel(**{**{f: getattr(base, f) for f in ("v0", "beta", "s_c", "alpha", "sigma0", "intervals",
-                                                            "lam", "tau_r", "branching", "branches", "sigma_hv")},
-                          **keep, "model": kind})
+    return dataclasses.replace(base, **keep, model=kind)
 
 
 # --- cross-validated comparison of the family --------------------------------------------------------------
