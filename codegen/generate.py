@@ -21,7 +21,7 @@ import numpy as np
 
 from sdhl_runtime import config as _config
 from sdhl_runtime.config import BRANCHINGS, GENERATOR_VERSION, ISO15622_ENVELOPE, LIMITS, SdhlConfig, spec_hash
-from sdhl_runtime.driver_model import gauss_hermite, hv_gap_variance
+from sdhl_runtime.driver_model import gauss_hermite, hv_decay, hv_gap_variance
 from sdhl_runtime.errors import InternalError
 
 from sdhl_runtime.solver import PRED_HORIZON_S
@@ -94,6 +94,8 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         alpha=repr(d.alpha),
         sigma0=repr(d.sigma0),
         hv_gap_var=hv_var,
+        hv_accel=1 if d.tau_hv > 0.0 else 0,
+        rho_hv=repr(hv_decay(d.tau_hv, v.dt)),
         lam=repr(d.lam),
         tau_r=repr(d.tau_r),
         Q=_c_list(w.Q),

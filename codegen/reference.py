@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sdhl_runtime.config import SdhlConfig
-from sdhl_runtime.driver_model import branch_distribution
+from sdhl_runtime.driver_model import branch_distribution, hv_speeds
 from sdhl_runtime.state import ControllerInput
 
 from .model import GAP_ERR_PRED, LinearModel
@@ -69,7 +69,8 @@ def predecessor_accel(s: ControllerInput, depth: int, a_leader: float) -> float:
 
 def build_tree(config: SdhlConfig, s: ControllerInput) -> ReferenceTree:
     veh, N = config.vehicle, config.tree.horizon
-    v_hv = s.v_leader + s.leader_range_rate
+    # the background HV's predicted speed at each depth (held when driver.tau_hv is 0)
+    v_hv = hv_speeds(s.v_leader + s.leader_range_rate, s.hv_accel, config.driver.tau_hv, veh.dt, N)
     t = ReferenceTree()
     t.parent.append(-1)
     t.depth.append(0)
@@ -87,7 +88,7 @@ def build_tree(config: SdhlConfig, s: ControllerInput) -> ReferenceTree:
         t.p_branch.append(p_branch)
         t.a_leader.append(a_l)
         t.a_pred.append(a_p)
-        t.radar_gap.append(t.radar_gap[parent] + veh.dt * (v_hv - t.v_leader[parent]))
+        t.radar_gap.append(t.radar_gap[parent] + veh.dt * (v_hv[t.depth[parent]] - t.v_leader[parent]))
         t.v_leader.append(max(t.v_leader[parent] + veh.dt * a_l, 0.0))
         return t.n - 1
 
@@ -106,7 +107,8 @@ def build_tree(config: SdhlConfig, s: ControllerInput) -> ReferenceTree:
             t.child_probs.append([])
             return
         probs, values = branch_distribution(config.driver, t.v_leader[node], t.radar_gap[node], veh.dt,
-                                            veh.a_min, veh.a_max, t.a_leader[node], v_hv - t.v_leader[node])
+                                            veh.a_min, veh.a_max, t.a_leader[node],
+                                            v_hv[t.depth[node]] - t.v_leader[node])
         t.child_probs.append(probs)
         for p, a in zip(probs, values):
             pi = t.prob[node] * p

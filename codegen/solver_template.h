@@ -63,6 +63,12 @@ static const SDHL_SHARED double DT = $dt;
 /* variance of the leader's radar gap PRED_STEPS ahead from the background HV's own motion, sigma_hv^2 times
  * driver_model.hv_gap_variance (0: none). The tree holds the HV at its speed; this enters INFO_PRED_SD_GAP only. */
 static const SDHL_SHARED double HV_GAP_VAR = $hv_gap_var;
+/* the background HV's measured acceleration (in[IN_A_HV]) in the prediction: it decays by RHO_HV per step
+ * (exp(-DT / tau_hv), driver_model.hv_speeds); HV_ACCEL 0 (tau_hv 0) holds the HV at its measured speed */
+#define HV_ACCEL $hv_accel
+static const SDHL_SHARED double RHO_HV = $rho_hv;
+/* the HV's forecast covers the tree's depths and the prediction's */
+#define HV_STEPS (N_H > PRED_STEPS ? N_H : PRED_STEPS)
 static const SDHL_SHARED double AMIN = $a_min;
 static const SDHL_SHARED double AMAX = $a_max;
 /* Limits profile of the command (the QP's box): 0 "paper", [AMIN, AMAX] at every speed; 1 "iso15622", ISO 15622's
@@ -115,7 +121,10 @@ typedef struct {
     int n_nodes, depth_max;
     int parent[NMAX], depth[NMAX], n_children[NMAX];
     double prob[NMAX], p_branch[NMAX], a_leader[NMAX], a_pred[NMAX], v_leader[NMAX], radar_gap[NMAX];
-    double free_resp[NMAX][NX], x0[NX], v_hv;
+    double free_resp[NMAX][NX], x0[NX];
+    /* the background HV's predicted speed at each depth, and how much farther than at its measured speed it
+     * travels from each depth to PRED_STEPS (exactly 0 when it keeps its speed) */
+    double v_hv[HV_STEPS + 1], hv_extra[HV_STEPS + 1];
     /* this step's leader model (from the input, DRV_* order), and its parameter-only subexpressions
      * (${prefix}_driver_prepare, once per step) */
     double drv[DRV_LEN], drv_q[$n_driver_q];

@@ -77,8 +77,8 @@ static int driver_ok(const double *in) {
 }
 
 /* Input layout (double in[]): follower_index, v, a, v_L, a_L, gap_to_ego (h_L), radar_gap (s),
- * radar_range_rate, v_P, a_P, gap_P (h_P), n_plan, the leader model (v0, beta, s_c, alpha, sigma0, lambda,
- * tau_r), plan[N_H]. */
+ * radar_range_rate, a_HV (the background HV's measured acceleration, read when HV_ACCEL), v_P, a_P, gap_P (h_P),
+ * n_plan, the leader model (v0, beta, s_c, alpha, sigma0, lambda, tau_r), plan[N_H]. */
 int ${prefix}_step(const double *in, double *U_out, double *info, void *workspace) {
     ws_t *w = (ws_t *)workspace;
     double t0 = now_us(), t1, t2, t3;

@@ -107,7 +107,7 @@ static void push_children(ws_t *w, int node) {
         /* the leader model (eq. 11 or a relative, generated from codegen/symbolic.py): mean and spread of the
          * leader's next acceleration from its state (v, s, a, v_HV) at this node; its radar-gap part once per
          * sibling group */
-        const double x[4] = {w->v_leader[node], w->radar_gap[node], w->a_leader[node], w->v_hv};
+        const double x[4] = {w->v_leader[node], w->radar_gap[node], w->a_leader[node], w->v_hv[w->depth[node]]};
         double *g = node == 0 ? w->kid_gap_root : w->kid_gap[w->parent[node]];
         if (node == 0 || !w->kid_gap_ok[w->parent[node]]) {
             const double *arg[3] = {w->drv, w->drv_q, &w->radar_gap[node]};
@@ -168,8 +168,7 @@ static double pred_accel(const double *in, int d, double a_leader) {
     return in[IN_AP];
 }
 
-static void add_node(ws_t *w, int parent, double p_branch, double prob, double a_leader, double a_pred,
-                     double v_hv) {
+static void add_node(ws_t *w, int parent, double p_branch, double prob, double a_leader, double a_pred) {
     int n = w->n_nodes++;
     int d = w->depth[parent] + 1;
     w->parent[n] = parent;
@@ -181,8 +180,8 @@ static void add_node(ws_t *w, int parent, double p_branch, double prob, double a
     w->prob[n] = prob;
     w->a_leader[n] = a_leader;
     w->a_pred[n] = a_pred;
-    /* the background HV keeps its current speed in prediction */
-    w->radar_gap[n] = w->radar_gap[parent] + DT * (v_hv - w->v_leader[parent]);
+    /* the radar gap moves with the parent's speeds: the leader's and the HV's predicted one at that depth */
+    w->radar_gap[n] = w->radar_gap[parent] + DT * (w->v_hv[d - 1] - w->v_leader[parent]);
     w->v_leader[n] = w->v_leader[parent] + DT * a_leader;
     if (w->v_leader[n] < 0.0) w->v_leader[n] = 0.0;
     if (d > w->depth_max) w->depth_max = d;
@@ -196,11 +195,29 @@ static void add_node(ws_t *w, int parent, double p_branch, double prob, double a
     }
 }
 
+/* The background HV's predicted speeds v_hv[0..HV_STEPS] (driver_model.hv_speeds: without HV_ACCEL the measured
+ * one throughout) and hv_extra[d], the distance it travels from depth d to PRED_STEPS beyond v_hv[0] (PRED_STEPS -
+ * d) DT. */
+static void predict_hv(ws_t *w, const double *in) {
+    double a = in[IN_A_HV];
+    int k;
+    w->v_hv[0] = in[IN_VL] + in[IN_RANGE_RATE];
+    for (k = 0; k < HV_STEPS; ++k) {
+        if (HV_ACCEL) {
+            w->v_hv[k + 1] = maxd(w->v_hv[k] + DT * a, 0.0);
+            a *= RHO_HV;
+        } else {
+            w->v_hv[k + 1] = w->v_hv[0];
+        }
+    }
+    w->hv_extra[PRED_STEPS] = 0.0;
+    for (k = PRED_STEPS - 1; k >= 0; --k) w->hv_extra[k] = w->hv_extra[k + 1] + DT * (w->v_hv[k] - w->v_hv[0]);
+}
+
 void grow_tree(ws_t *w, const double *in) {
-    const double v_hv = in[IN_VL] + in[IN_RANGE_RATE];
     const int first = (int)in[IN_FOLLOWER] == 1;
     int k;
-    w->v_hv = v_hv;
+    predict_hv(w, in);
     w->n_nodes = 1;
     w->depth_max = 0;
     w->parent[0] = -1;
@@ -217,7 +234,7 @@ void grow_tree(ws_t *w, const double *in) {
     if (BASELINE) {
         /* HL-CACC: one branch in which a_L and a_P keep their measured values */
         while (w->n_nodes < NMAX && w->depth[w->n_nodes - 1] < N_H)
-            add_node(w, w->n_nodes - 1, 1.0, 1.0, in[IN_AL], w->a_pred[0], v_hv);
+            add_node(w, w->n_nodes - 1, 1.0, 1.0, in[IN_AL], w->a_pred[0]);
         return;
     }
     w->heap_n = 0;
@@ -232,14 +249,14 @@ void grow_tree(ws_t *w, const double *in) {
         } else if (--w->heap_n > 0) {
             heap_replace_top(w, w->heap[w->heap_n]);
         }
-        add_node(w, w->cand_parent[c], w->cand_p[c], w->cand_prob[c], a, pred_accel(in, d, a), v_hv);
+        add_node(w, w->cand_parent[c], w->cand_p[c], w->cand_prob[c], a, pred_accel(in, d, a));
         push_children(w, n);
     }
 }
 
 /* The tree's leader PRED_STEPS ahead: each node at that depth with its realisation probability, each shallower
  * one with its residual mass (its probability minus its children's), moved on from its depth with its leader
- * acceleration held (the speed stopping at 0) and the background HV at its current speed; out = mean and
+ * acceleration held (the speed stopping at 0) and the background HV as predicted (predict_hv); out = mean and
  * standard deviation of the speed and of the radar gap of that mixture, the gap's with the HV's own motion
  * (HV_GAP_VAR) added (hil_sim.metrics.tree_prediction). */
 void predict_leader(ws_t *w, double *out) {
@@ -257,7 +274,8 @@ void predict_leader(ws_t *w, double *out) {
         t_run = (a < 0.0 && v / -a < tau) ? v / -a : tau;
         v_end = v + a * t_run;
         if (v_end < 0.0) v_end = 0.0;
-        gap_end = w->radar_gap[i] + w->v_hv * tau - (v * t_run + 0.5 * a * t_run * t_run);
+        gap_end = w->radar_gap[i] + (w->v_hv[0] * tau + w->hv_extra[w->depth[i]])
+                  - (v * t_run + 0.5 * a * t_run * t_run);
         /* West's running weighted mean and variance: one pass, no second loop over the nodes */
         sw += mass;
         dm = mass / sw;

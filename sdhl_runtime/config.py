@@ -35,7 +35,7 @@ from typing import Any, Mapping
 
 from .errors import ConfigError
 
-GENERATOR_VERSION = "1.1.0"
+GENERATOR_VERSION = "1.2.0"
 
 
 def finite_number(name: str, value: Any) -> float:
@@ -107,11 +107,17 @@ class DriverModel:
     # the HV at its speed, so this enters only the spread of the leader's predicted radar gap (INFO_PRED_SD_GAP,
     # driver_model.hv_gap_variance) and the estimator's reading of it, never the plan; 0 (the paper) leaves both out
     sigma_hv: float = 0.0
+    # s: the background HV's measured acceleration (the least-squares slope of its speed over the last
+    # driver_model.HV_ACCEL_WINDOW_S, the step's input IN_A_HV) carried into the prediction, decaying with this time
+    # constant: a_HV(k) = a_HV(0) exp(-k dt / tau_hv), the HV's speed stopping at 0 (driver_model.hv_speeds). The
+    # leader's model then sees the HV slow down or speed up. 0 (the paper) holds the HV at its measured speed.
+    tau_hv: float = 0.0
 
     def __post_init__(self) -> None:
         for name, region in DRIVER_SCHEMA:
             _REGION_CHECKS[region](f"driver.{name}", getattr(self, name))
         non_negative_number("driver.sigma_hv", self.sigma_hv)
+        non_negative_number("driver.tau_hv", self.tau_hv)
         _check_int("driver.intervals", self.intervals, 1, 64)
         if self.model not in MODELS:
             raise ConfigError("driver.model", f"must be one of {', '.join(MODELS)}, got {self.model!r}")
@@ -332,6 +338,7 @@ class SdhlConfig:
                 "branching": d.branching,
                 "branches": d.branches,
                 "sigma_hv": d.sigma_hv,
+                "tau_hv": d.tau_hv,
             },
         }
 

@@ -12,6 +12,7 @@ same formulas in the same order of operations; tests compare the two.
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Sequence
 
 import numpy as np
@@ -35,6 +36,72 @@ def hv_gap_variance(steps: int, dt: float) -> float:
     branches, it adds to the tree's own spread of the gap."""
     n = max(steps - 1, 0)
     return dt**3 * (n * (n + 1) * (2 * n + 1) // 6)
+
+
+# s: the window of the background HV's measured acceleration (IN_A_HV): the least-squares slope of its speed
+# (the leader's speed plus its radar range rate) over the last HV_ACCEL_WINDOW_S. The calibration estimates it from
+# the records the same way (hil_sim.calib.calib_family.causal_acceleration).
+HV_ACCEL_WINDOW_S = 0.5
+
+
+def hv_decay(tau_hv: float, dt: float) -> float:
+    """Per-step factor of the HV's predicted acceleration, ``exp(-dt / tau_hv)``; 0 when ``tau_hv`` is 0 (off)."""
+    return math.exp(-dt / tau_hv) if tau_hv > 0.0 else 0.0
+
+
+def hv_speeds(v_hv: float, a_hv: float, tau_hv: float, dt: float, steps: int) -> list[float]:
+    """The background HV's predicted speed at depths ``0..steps``: its measured acceleration ``a_hv`` decaying by
+    :func:`hv_decay` per step, the speed stopping at 0: ``v(k+1) = max(v(k) + dt a(k), 0)``, ``a(k+1) = rho
+    a(k)``. With ``tau_hv`` 0 the HV keeps its measured speed (the paper). The generated C computes the same
+    recursion (tree_template.c)."""
+    if not tau_hv > 0.0:
+        return [v_hv] * (steps + 1)
+    out = [v_hv]
+    a, rho = a_hv, hv_decay(tau_hv, dt)
+    for _ in range(steps):
+        out.append(max(out[-1] + dt * a, 0.0))
+        a *= rho
+    return out
+
+
+class WindowSlope:
+    """Causal least-squares slope of a signal over its last ``window_s`` seconds (the HV's acceleration from its
+    speed): ``round(window_s / period_s) + 1`` samples at their arrival times. :attr:`value` is None until the
+    window is full; a non-finite sample, a pause longer than ``max_gap_s`` or a jump larger than ``max_jump``
+    (another target: a cut-in, a lane change) restarts it. On evenly spaced samples it equals the calibration's
+    ``causal_acceleration`` (a Savitzky-Golay first derivative)."""
+
+    def __init__(self, window_s: float = HV_ACCEL_WINDOW_S, period_s: float = 0.1, max_gap_s: float = 0.15,
+                 max_jump: float = 2.0) -> None:
+        if not (window_s > 0.0 and period_s > 0.0 and max_gap_s > 0.0 and max_jump > 0.0):
+            raise ValueError("WindowSlope: window_s, period_s, max_gap_s and max_jump must be > 0")
+        self.n = max(int(round(window_s / period_s)) + 1, 2)
+        self.max_gap_s, self.max_jump = max_gap_s, max_jump
+        self._samples: deque[tuple[float, float]] = deque(maxlen=self.n)
+
+    def reset(self) -> None:
+        self._samples.clear()
+
+    def update(self, t: float, x: float) -> None:
+        if not (math.isfinite(t) and math.isfinite(x)):
+            self.reset()
+            return
+        if self._samples:
+            t_last, x_last = self._samples[-1]
+            if not 0.0 < t - t_last <= self.max_gap_s or abs(x - x_last) > self.max_jump:
+                self.reset()
+        self._samples.append((t, x))
+
+    @property
+    def value(self) -> float | None:
+        if len(self._samples) < self.n:
+            return None
+        t0 = self._samples[-1][0]
+        ts = [t - t0 for t, _ in self._samples]
+        xs = [x for _, x in self._samples]
+        tm, xm = sum(ts) / self.n, sum(xs) / self.n
+        stt = sum((t - tm) ** 2 for t in ts)
+        return sum((t - tm) * (x - xm) for t, x in zip(ts, xs)) / stt
 
 
 def optimal_velocity(model: DriverModel, s: float | np.ndarray) -> float | np.ndarray:

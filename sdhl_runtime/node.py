@@ -81,12 +81,13 @@ from can_dbc import (
 )
 
 from .config import SdhlConfig
+from .driver_model import WindowSlope
 from .errors import ConfigError, FrameError
 from .fallback import AccLaw, Applied, ControlledStop, FallbackShaper, JerkLimit, LeadAccelEstimate
 from .plausibility import ActuatorMonitor, PlausibilityLimits, PlausibilityMonitor, Sample, Track
 from .safety import LagTracker, Reason, SafetyDecision, SafetyLayer, SafetyParams
 from .solver import DEFAULT_BUILD_DIR, Controller, StepResult
-from .state import ControllerInput
+from .state import MAX_ABS_ACCEL, ControllerInput
 
 _SOLVE_TIME_MAX_US = 1_000_000
 # A leader whose frames are missing this long is taken to be another one when they return (a platoon re-formed
@@ -220,6 +221,10 @@ class ControllerNode:
                                        resolution=_COMMAND_RESOLUTION)
         self.lead = LeadAccelEstimate(max_dt=1.5 * period_s)  # the predecessor's acceleration, for ACC
         self._lead_sample: Sample | None = None
+        # the background HV's acceleration (the step's IN_A_HV): the slope of its speed, the leader's broadcast
+        # speed plus its radar range rate, over the last driver_model.HV_ACCEL_WINDOW_S
+        self.hv = WindowSlope(period_s=period_s, max_gap_s=(self.timing.stale_periods + 0.5) * period_s)
+        self._hv_sample: Sample | None = None
         self._consecutive_failures = 0
         self._consecutive_successes = 0
         self._solver_stop = False
@@ -362,7 +367,7 @@ class ControllerNode:
         length = self.config.vehicle.vehicle_length
         if self.k == 1:
             return ControllerInput(1, ego.speed, ego.accel, ls.speed, ls.accel, ego.radar_gap, lr.radar_gap,
-                                   lr.radar_range_rate, ls.speed, ls.accel, ego.radar_gap)
+                                   lr.radar_range_rate, ls.speed, ls.accel, ego.radar_gap, hv_accel=self.hv_accel)
         ps: VehicleState = L[(VehicleState, self.k - 1)].message  # type: ignore[assignment]
         plan_slot = L[(VehiclePlan, self.k - 1)]
         plan: tuple[float, ...] = ()
@@ -370,7 +375,8 @@ class ControllerNode:
             plan = plan_slot.message.accels  # type: ignore[attr-defined]
         gap_to_leader = lp.position - length - own.position
         return ControllerInput(self.k, ego.speed, ego.accel, ls.speed, ls.accel, max(gap_to_leader, 0.0),
-                               lr.radar_gap, lr.radar_range_rate, ps.speed, ps.accel, ego.radar_gap, plan)
+                               lr.radar_gap, lr.radar_range_rate, ps.speed, ps.accel, ego.radar_gap, plan,
+                               self.hv_accel)
 
     def tick(self, now_ns: int) -> list[can.Message]:
         """One control step at ``now_ns``: returns the command, status and plan frames to send."""
@@ -379,6 +385,7 @@ class ControllerNode:
         self.plausibility.cross_check(self._latest, self._retract)
         self._watch_actuator()
         self._watch_lead()
+        self._watch_hv()
         self._last_tick_ns = now_ns
         leader = self._group_state("leader", now_ns)
         pred = self._group_state("predecessor", now_ns)
@@ -561,6 +568,22 @@ class ControllerNode:
         if plan:
             plan = (u,) + tuple(plan[1:])
         return u, plan
+
+    def _watch_hv(self) -> None:
+        """Feed the HV's speed (leader speed + its radar range rate) to its slope once per new leader radar sample."""
+        cur = self._latest[(LeaderRadar, None)].cur
+        ls = self._latest[(LeaderState, None)].message
+        if cur is None or ls is None or cur is self._hv_sample:
+            return
+        self._hv_sample = cur
+        self.hv.update(cur.at_ns / 1e9, ls.speed + cur.message.radar_range_rate)  # type: ignore[attr-defined]
+
+    @property
+    def hv_accel(self) -> float:
+        """The HV's measured acceleration for the step: the slope, 0 until its window is full, within the
+        inputs' range."""
+        value = self.hv.value
+        return 0.0 if value is None else min(max(value, -MAX_ABS_ACCEL), MAX_ABS_ACCEL)
 
     def _watch_lead(self) -> None:
         """Feed the predecessor-acceleration estimate (ACC's feedforward) once per new range-rate sample."""

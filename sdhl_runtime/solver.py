@@ -25,8 +25,9 @@ from .state import ControllerInput
 DEFAULT_BUILD_DIR = Path("build") / "solvers"
 
 # The call interface: codegen/abi.py emits these into the generated <prefix>_abi.h the C includes.
-IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_VP, IN_AP, IN_GAP_P, \
-    IN_NPLAN, IN_V0, IN_BETA, IN_SC, IN_ALPHA, IN_SIGMA0, IN_LAMBDA, IN_TAU_R, IN_PLAN = range(20)
+# IN_A_HV: the background HV's measured acceleration (driver.tau_hv; the step ignores it when that is 0)
+IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_A_HV, IN_VP, IN_AP, IN_GAP_P, \
+    IN_NPLAN, IN_V0, IN_BETA, IN_SC, IN_ALPHA, IN_SIGMA0, IN_LAMBDA, IN_TAU_R, IN_PLAN = range(21)
 # the leader model's parameters in the input vector, in[IN_V0 + k] for DRIVER_PARAMS[k] (DriverModel's names)
 DRIVER_PARAMS = tuple(name for name, _ in DRIVER_SCHEMA)
 DRV_V0, DRV_BETA, DRV_SC, DRV_ALPHA, DRV_SIGMA0, DRV_LAMBDA, DRV_TAU_R, DRV_LEN = range(8)
@@ -85,6 +86,7 @@ def write_input(buf: Any, s: ControllerInput, horizon: int) -> None:
     buf[IN_GAP_L] = s.gap_to_leader
     buf[IN_RADAR_GAP] = s.leader_radar_gap
     buf[IN_RANGE_RATE] = s.leader_range_rate
+    buf[IN_A_HV] = s.hv_accel
     buf[IN_VP] = s.v_pred
     buf[IN_AP] = s.a_pred
     buf[IN_GAP_P] = s.gap_pred

@@ -1,7 +1,8 @@
 """The measured state of one follower at one control step, and its strict validation from JSON.
 
 Field names follow the ``sdhl solve`` contract (DESIGN.md): ``ego {v, a}``, ``leader {v, a, gap_to_ego,
-radar_gap, radar_range_rate}``, ``predecessor {v, a, gap, plan}``. For follower 1 the predecessor is the leader;
+radar_gap, radar_range_rate}`` (and the optional ``hv_accel``, the background HV's measured acceleration, 0 when
+absent), ``predecessor {v, a, gap, plan}``. For follower 1 the predecessor is the leader;
 its object may then be omitted (the leader's speed, acceleration and gap are used).
 """
 
@@ -35,6 +36,8 @@ class ControllerInput:
     a_pred: float
     gap_pred: float  # h_P: ego radar gap to its predecessor
     pred_plan: tuple[float, ...] = ()
+    # the background HV's acceleration as measured (driver_model.WindowSlope of v_L + range rate); 0 when unknown
+    hv_accel: float = 0.0
 
     def validate(self) -> "ControllerInput":
         """Range-check every field (used for values that did not come through :func:`from_json`)."""
@@ -47,6 +50,7 @@ class ControllerInput:
             ("leader.gap_to_ego", self.gap_to_leader, 0.0, MAX_GAP),
             ("leader.radar_gap", self.leader_radar_gap, 0.0, MAX_GAP),
             ("leader.radar_range_rate", self.leader_range_rate, -MAX_SPEED, MAX_SPEED),
+            ("leader.hv_accel", self.hv_accel, -MAX_ABS_ACCEL, MAX_ABS_ACCEL),
             ("predecessor.v", self.v_pred, 0.0, MAX_SPEED),
             ("predecessor.a", self.a_pred, -MAX_ABS_ACCEL, MAX_ABS_ACCEL),
             ("predecessor.gap", self.gap_pred, 0.0, MAX_GAP),
@@ -104,6 +108,7 @@ def from_mapping(data: Any) -> ControllerInput:
     gap_l = _field(leader, "leader", "gap_to_ego", 0.0, MAX_GAP)
     s = _field(leader, "leader", "radar_gap", 0.0, MAX_GAP)
     rr = _field(leader, "leader", "radar_range_rate", -MAX_SPEED, MAX_SPEED)
+    a_hv = _field(leader, "leader", "hv_accel", -MAX_ABS_ACCEL, MAX_ABS_ACCEL) if "hv_accel" in leader else 0.0
     if "predecessor" in data or k > 1:
         pred = _object(data, "predecessor")
         v_p = _field(pred, "predecessor", "v", 0.0, MAX_SPEED)
@@ -118,7 +123,7 @@ def from_mapping(data: Any) -> ControllerInput:
                      for i, p in enumerate(plan_raw))
     else:
         v_p, a_p, gap_p, plan = v_l, a_l, gap_l, ()
-    return ControllerInput(k, v, a, v_l, a_l, gap_l, s, rr, v_p, a_p, gap_p, plan)
+    return ControllerInput(k, v, a, v_l, a_l, gap_l, s, rr, v_p, a_p, gap_p, plan, a_hv)
 
 
 def from_json(text: str) -> ControllerInput:

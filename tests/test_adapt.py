@@ -4,6 +4,7 @@ reset and bad input, and the ``adapt`` switch end to end."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -301,18 +302,25 @@ def test_on_a_recorded_driver_the_estimator_equals_the_reference(options):
 
 
 @pytest.mark.parametrize("config", [CALIBRATED, SdhlConfig(), CALIBRATED.with_controller("baseline"),
-                                    CALIBRATED.with_driver(sigma_hv=0.0), SdhlConfig().with_driver(sigma_hv=0.5)],
-                         ids=["calibrated", "paper", "baseline", "calibrated-without-hv", "paper-with-hv"])
+                                    CALIBRATED.with_driver(sigma_hv=0.0), SdhlConfig().with_driver(sigma_hv=0.5),
+                                    CALIBRATED.with_driver(tau_hv=1.5)],
+                         ids=["calibrated", "paper", "baseline", "calibrated-without-hv", "paper-with-hv",
+                              "calibrated-hv-accel"])
 def test_the_steps_leader_prediction_equals_the_tree_mixture_reference(config):
     """INFO_PRED_*: the tree's leader 1 s ahead, computed in the step, against hil_sim.metrics.tree_prediction on
-    the tree the step returns."""
+    the tree the step returns (with ``tau_hv``, behind HVs that brake, to a stop too, or speed up)."""
     from hil_sim.metrics import tree_prediction
+    from sdhl_runtime.driver_model import hv_speeds
 
     ctrl = controller(config)
-    for s in [*STATES[:120], leader_input(0.0, 0.0, 3.0, 0.0), leader_input(8.0, -4.0, 6.0, -3.0)]:
+    dt, tau_hv = config.vehicle.dt, config.driver.tau_hv
+    for i, s in enumerate([*STATES[:120], leader_input(0.0, 0.0, 3.0, 0.0), leader_input(8.0, -4.0, 6.0, -3.0)]):
+        if tau_hv > 0:
+            s = dataclasses.replace(s, hv_accel=(-9.0, -3.0, 0.0, 2.0)[i % 4])
         r = ctrl.step(s)
-        mv, sv, mg, sg, _ = tree_prediction(ctrl.tree(), 10, config.vehicle.dt, s.v_leader + s.leader_range_rate,
-                                            s.a_leader, hv_gap_var=hv_gap_var(config))
+        v_hv = s.v_leader + s.leader_range_rate
+        mv, sv, mg, sg, _ = tree_prediction(ctrl.tree(), 10, dt, v_hv, s.a_leader, hv_gap_var=hv_gap_var(config),
+                                            hv_speeds=hv_speeds(v_hv, s.hv_accel, tau_hv, dt, 10))
         # (a point mass: both spreads are rounding noise, far below the scores' 0.01 floor)
         np.testing.assert_allclose(r.prediction, (mv, sv, mg, sg), rtol=1e-9, atol=1e-7)
 

@@ -552,40 +552,47 @@ def test_family_recovers_the_parameters_of_the_model_that_made_the_data(truth: D
     assert fit["objective"] <= float(f_true[0]) + 1e-4
 
 
-def _monte_carlo(model: DriverModel, v: float, s: float, a: float, v_hv: float, n: int, k: int,
+def _monte_carlo(model: DriverModel, v: float, s: float, a: float, v_hv: float, a_hv: float, n: int, k: int,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """k-step-ahead samples of (v, s) of the tree's recursion, drawn with the scalar branch_moments; the gap moves
-    with the HV's speed, a random walk of step sd ``sigma_hv sqrt(dt)`` the leader's model does not see (it is
-    held at ``v_hv``, as in the tree)."""
+    """k-step-ahead samples of (v, s) of the tree's recursion, drawn with the scalar branch_moments. The leader's
+    model sees the HV's forecast (its measured acceleration ``a_hv`` decaying as ``exp(-k dt / tau_hv)``, held at
+    ``v_hv`` without ``tau_hv``, as in the tree); the gap moves with the HV's speed, that forecast plus a random
+    walk of step sd ``sigma_hv sqrt(dt)``."""
+    rho = math.exp(-DT / model.tau_hv) if model.tau_hv > 0 else 0.0
     vs, ss = np.empty(n), np.empty(n)
     for i in range(n):
-        vi, si, ai, hv = v, s, a, v_hv
+        vi, si, ai, hv, fc, ah = v, s, a, v_hv, v_hv, (a_hv if model.tau_hv > 0 else 0.0)
         for _ in range(k):
-            mean, sd = branch_moments(model, vi, si, DT, ai, v_hv - vi, -5.0, 3.0)
+            mean, sd = branch_moments(model, vi, si, DT, ai, fc - vi, -5.0, 3.0)
             ai = mean + sd * rng.normal()
             si = si + DT * (hv - vi)
             vi = max(vi + DT * ai, 0.0)
-            hv = hv + model.sigma_hv * math.sqrt(DT) * rng.normal()
+            hv = hv + DT * ah + model.sigma_hv * math.sqrt(DT) * rng.normal()
+            fc += DT * ah
+            ah *= rho
         vs[i], ss[i] = vi, si
     return vs, ss
 
 
 @pytest.mark.parametrize("model", [FVDM_TRUE, OU_TRUE, DriverModel(v0=22.0, beta=0.4, s_c=8.0, alpha=2.0,
                                                                    sigma0=0.3),
-                                   dataclasses.replace(OU_TRUE, sigma_hv=0.4)],
-                         ids=["fvdm", "ou_fvdm", "paper", "ou_fvdm-with-hv"])
+                                   dataclasses.replace(OU_TRUE, sigma_hv=0.4),
+                                   dataclasses.replace(OU_TRUE, sigma_hv=0.3, tau_hv=0.8)],
+                         ids=["fvdm", "ou_fvdm", "paper", "ou_fvdm-with-hv", "ou_fvdm-with-hv-accel"])
 def test_predictive_moments_match_a_monte_carlo_of_the_same_model(model: DriverModel) -> None:
     rng = np.random.default_rng(11)
-    states = [(10.0, _equilibrium_gap(model, 10.0) + 3.0, 0.4, 11.0), (15.0, _equilibrium_gap(model, 15.0) - 4.0,
-                                                                        -0.5, 14.0)]
-    st = fam.Starts(*(np.array([x[i] for x in states]) for i in range(4)), np.zeros((10, 2)), np.zeros((10, 2)),
+    # (v, s, a, v_HV, a_HV): the HV braking hard behind the first start, speeding up in front of the second
+    states = [(10.0, _equilibrium_gap(model, 10.0) + 3.0, 0.4, 11.0, -4.0),
+              (15.0, _equilibrium_gap(model, 15.0) - 4.0, -0.5, 14.0, 1.2)]
+    st = fam.Starts(*(np.array([x[i] for x in states]) for i in range(5)), np.zeros((10, 2)), np.zeros((10, 2)),
                     np.zeros(2, dtype=int), 2)
-    vals = {n: np.array([getattr(model, n)]) for n in fam.PARAMS[model.model]}
+    names = fam.PARAMS[model.model] if model.tau_hv > 0 else [p for p in fam.PARAMS[model.model] if p != "tau_hv"]
+    vals = {n: np.array([getattr(model, n)]) for n in names}
     mo = fam.predict(model.model, vals, st, 10, DT)
     n = 4000
-    for j, (v, s, a, v_hv) in enumerate(states):
+    for j, (v, s, a, v_hv, a_hv) in enumerate(states):
         for k in (5, 10):
-            vs, ss = _monte_carlo(model, v, s, a, v_hv, n, k, rng)
+            vs, ss = _monte_carlo(model, v, s, a, v_hv, a_hv, n, k, rng)
             sd_v, sd_s = vs.std(ddof=1), ss.std(ddof=1)
             assert mo.mv[k - 1, 0, j] == pytest.approx(vs.mean(), abs=4 * sd_v / math.sqrt(n) + 2e-3)
             assert mo.ms[k - 1, 0, j] == pytest.approx(ss.mean(), abs=4 * sd_s / math.sqrt(n) + 2e-3)
@@ -616,7 +623,7 @@ def test_constant_acceleration_floor_matches_its_closed_form() -> None:
         ss[k - 1] = np.sqrt(np.sum((DT**2 * (k - 1 - i) * (k - i) / 2)[:, None] ** 2 * var_e, axis=0))
         V[k - 1] = mv[k - 1] + rng.normal(0.0, 0.3, n)
         S[k - 1] = ms[k - 1] + rng.normal(0.0, 0.2, n)
-    st = fam.Starts(v, s, a, v_hv, V, S, np.zeros(n, dtype=int), n)
+    st = fam.Starts(v, s, a, v_hv, np.zeros(n), V, S, np.zeros(n, dtype=int), n)
     mo = fam.predict(fam.FLOOR, {"sigma0": np.array([sigma])}, st, 10, DT)
     assert np.allclose(mo.mv[:, 0], mv) and np.allclose(mo.ms[:, 0], ms)
     assert np.allclose(np.sqrt(mo.pvv[:, 0]), sv) and np.allclose(np.sqrt(mo.pss[:, 0]), ss)
@@ -728,3 +735,23 @@ def test_choice_prefers_the_model_that_beats_the_floor_on_more_criteria() -> Non
     assert verdicts["wide"]["cov90_in_0.85_0.95"] and not verdicts["ou_fvdm"]["cov90_in_0.85_0.95"]
     assert fam.choose_model({"a": cv(0.2, 1.0, 0.9), "b": cv(0.2, 0.9, 0.9), "const_accel": cv(0.3, 1.4, 0.8)})[0] \
         == "b"
+
+
+def test_the_nodes_hv_acceleration_is_the_calibrations_causal_acceleration() -> None:
+    """The HV's acceleration the node measures (driver_model.WindowSlope over HV_ACCEL_WINDOW_S, at the frames'
+    arrival times) is the one the family is fitted with (calib_family.causal_acceleration, a Savitzky-Golay
+    derivative on the record's grid); a non-finite sample, a pause or a jump (another car) restarts it."""
+    from sdhl_runtime.driver_model import HV_ACCEL_WINDOW_S, WindowSlope
+
+    rng = np.random.default_rng(3)
+    v = 15.0 + np.cumsum(rng.normal(0.0, 0.05, 200))
+    want = fam.causal_acceleration(v, DT, HV_ACCEL_WINDOW_S)
+    est = WindowSlope()
+    got = []
+    for i, x in enumerate(v):
+        est.update(i * DT + 7.0, float(x))
+        got.append(np.nan if est.value is None else est.value)
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    for bad in ((20.0 * DT + 7.0 + 0.5, 15.0), (21.0 * DT + 7.0 + 0.5, 25.0), (22.0 * DT + 7.0 + 0.5, math.nan)):
+        est.update(*bad)
+        assert est.value is None

@@ -140,7 +140,8 @@ def test_params_file_sets_model_branching_and_cvar_risk(tmp_path):
     sdhl solve's params."""
     params = tmp_path / "p.json"
     params.write_text(json.dumps({"driver": {"model": "ou_fvdm", "lam": 0.3, "tau_r": 1.2, "sigma0": 1.5,
-                                             "branching": "gauss_hermite", "branches": 3, "sigma_hv": 0.3},
+                                             "branching": "gauss_hermite", "branches": 3, "sigma_hv": 0.3,
+                                             "tau_hv": 2.0},
                                   "risk": "cvar", "cvar_alpha": 0.8}))
     state = tmp_path / "s.json"
     state.write_text(json.dumps(STATE))
@@ -155,11 +156,29 @@ def test_params_file_sets_model_branching_and_cvar_risk(tmp_path):
     got = json.loads(out.stdout)
     assert got["params"]["risk"] == "cvar" and got["params"]["cvar_alpha"] == 0.8
     assert got["params"]["driver"]["model"] == "ou_fvdm" and got["params"]["driver"]["branching"] == "gauss_hermite"
-    assert got["params"]["driver"]["sigma_hv"] == 0.3
+    assert got["params"]["driver"]["sigma_hv"] == 0.3 and got["params"]["driver"]["tau_hv"] == 2.0
     assert got["status"] == "ok"
+    # the HV's measured acceleration is an optional input: a braking HV makes the follower brake more (the
+    # leader at the model's equilibrium gap behind it, 18.4 m at 16 m/s, follower 1 at the desired gap)
+    braking = tmp_path / "braking.json"
+    u0 = {}
+    for a_hv in (0.0, -4.0):
+        braking.write_text(json.dumps({"follower_index": 1, "ego": {"v": 16.0, "a": 0.0},
+                                       "leader": {"v": 16.0, "a": 0.0, "gap_to_ego": 15.0, "radar_gap": 18.4,
+                                                  "radar_range_rate": 0.0, "hv_accel": a_hv}}))
+        out = sdhl("solve", "--state", str(braking), "--nodes", "12", "--build-dir", str(tmp_path / "b"),
+                   "--driver-params", str(params), "--json")
+        assert out.returncode == 0, out.stderr
+        u0[a_hv] = json.loads(out.stdout)["u0"]
+    assert u0[-4.0] < u0[0.0] - 0.01
+    for value in ("NaN", '"x"', "99"):
+        braking.write_text(json.dumps(STATE).replace('"radar_range_rate"', f'"hv_accel": {value}, "radar_range_rate"'))
+        out = sdhl("solve", "--state", str(braking), "--nodes", "12", "--build-dir", str(tmp_path / "b"),
+                   "--driver-params", str(params), "--json")
+        assert out.returncode == 2 and "leader.hv_accel" in out.stderr and len(out.stderr.strip().splitlines()) == 1
     bad = tmp_path / "bad.json"
     for driver, field in (({"model": "idm"}, "driver.model"), ({"sigma_hv": -0.1}, "driver.sigma_hv"),
-                          ({"sigma_hv": "x"}, "driver.sigma_hv")):
+                          ({"sigma_hv": "x"}, "driver.sigma_hv"), ({"tau_hv": -1.0}, "driver.tau_hv")):
         bad.write_text(json.dumps({"driver": driver}))
         out = sdhl("solve", "--state", str(state), "--driver-params", str(bad), "--json")
         assert out.returncode == 2 and field in out.stderr and len(out.stderr.strip().splitlines()) == 1

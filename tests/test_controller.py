@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from codegen.model import GAP_ERR_PRED
 from codegen.reference import PROB_FLOOR, build_tree, node_qp, solve_reference
-from sdhl_runtime.config import SdhlConfig, TreeSpec, Vehicle, spec_hash
+from sdhl_runtime.config import SdhlConfig, TreeSpec, Vehicle, load_driver_params, spec_hash
 from sdhl_runtime.driver_model import branch_distribution, discretise
 from sdhl_runtime.state import ControllerInput
 
@@ -397,13 +397,18 @@ def test_backup_qp_solver_takes_over_when_the_ipm_fails():
     {"model": "ou_fvdm", "lam": 0.4, "tau_r": 1.5, "sigma0": 1.0},
     {"model": "ou_fvdm", "lam": 0.4, "tau_r": 1.5, "sigma0": 4.0, "branching": "gauss_hermite", "branches": 3},
     {"branching": "gauss_hermite", "branches": 5, "sigma0": 2.0},
+    {"model": "ou_fvdm", "lam": 0.4, "tau_r": 1.5, "sigma0": 1.0, "branching": "gauss_hermite", "branches": 3,
+     "tau_hv": 1.2},
 ])
 def test_leader_models_and_quadrature_branching_match_the_reference(driver):
     """Every leader model and branching of the params: the compiled tree equals the reference's node for node,
-    and the step equals Clarabel on the reference QP."""
+    and the step equals Clarabel on the reference QP (with ``tau_hv``, behind HVs that brake, some to a stop
+    within the horizon, or speed up)."""
     config = SDHL.with_driver(**driver)
     ctrl = controller(config)
-    for s in [*STATES[:60], *_kink_sweep(30, seed=3)]:
+    for i, s in enumerate([*STATES[:60], *_kink_sweep(30, seed=3)]):
+        if config.driver.tau_hv > 0:
+            s = dataclasses.replace(s, hv_accel=(-8.0, -2.5, 0.0, 1.5)[i % 4])
         r = ctrl.step(s)
         assert r.ok, r.status
         tree, ref = ctrl.tree(), build_tree(config, s)
@@ -411,6 +416,26 @@ def test_leader_models_and_quadrature_branching_match_the_reference(driver):
             np.testing.assert_allclose(tree[name], getattr(ref, name), rtol=1e-12, atol=1e-12, err_msg=name)
         sol = solve_reference(node_qp(config, s))
         assert abs(r.u0 - sol.U[0]) <= 1e-5
+
+
+def test_a_braking_hv_makes_the_leader_brake_in_the_prediction_and_the_follower_earlier():
+    """With ``tau_hv`` the HV's measured acceleration moves it in the tree: behind an HV braking at 4 m/s^2 the
+    leader's predicted speed and radar gap 1 s ahead are lower and the follower brakes earlier than behind one that
+    keeps its speed. Without ``tau_hv`` the step ignores the input (bit for bit)."""
+    s = ControllerInput(1, 15.0, 0.0, 15.0, 0.0, 15.0, 25.0, 0.0, 15.0, 0.0, 15.0)
+    braking = dataclasses.replace(s, hv_accel=-4.0)
+    calibrated = load_driver_params("calibrated")
+    with_hv = controller(calibrated.with_driver(tau_hv=2.0))
+    steady, brake = with_hv.step(s), with_hv.step(braking)
+    assert brake.ok and steady.ok
+    # the leader's mean speed at 1 s (the calibrated human reacts slowly: tau_r 2 s) and its radar gap (the HV
+    # travels about 1.5 m less in that second)
+    assert brake.prediction[0] < steady.prediction[0] - 0.03
+    assert brake.prediction[2] < steady.prediction[2] - 1.0
+    assert brake.u0 < steady.u0 - 0.05
+    without = controller(calibrated)
+    a, b = without.step(braking), without.step(s)
+    assert (a.U, a.prediction, a.objective) == (b.U, b.prediction, b.objective)
 
 
 def test_gauss_hermite_branches_carry_the_predictive_moments():

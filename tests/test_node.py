@@ -699,3 +699,44 @@ def test_the_first_hard_step_identifies_a_slow_lag_before_the_monitor_can(build_
     assert node._lag_evidence(a, u2 + (a - u2) * rho, u2, 17.0) is None  # noqa: SLF001
     tracker = node.lag_tracker
     assert tracker.update(node._lag_evidence(a, a_next, u, 17.0)) == pytest.approx(0.85)  # noqa: SLF001
+
+
+class _Recording(ScriptedController):
+    """A real controller that keeps the states the node hands it."""
+
+    def __init__(self, inner: Controller) -> None:
+        super().__init__(inner)
+        self.states: list = []
+
+    def step(self, s):  # type: ignore[override]
+        self.states.append(s)
+        return super().step(s)
+
+
+def test_the_node_measures_the_hvs_acceleration_from_the_leaders_speed_and_radar(build_dir):
+    """The step's IN_A_HV: the slope of the HV's speed (the leader's broadcast speed plus its radar range rate) over
+    the last 0.5 s, 0 until six samples have come in, restarted by a pause of the leader's radar frames."""
+    rec = _Recording(Controller(SdhlConfig(), build_dir=build_dir))
+    node = ControllerNode(follower_index=1, controller=rec)
+    p = Platoon(1)
+    enc = p.enc
+
+    def frames(n: int) -> list[can.Message]:
+        # the leader keeps 17 m/s; the HV ahead of it brakes at 2 m/s^2 from 17 m/s (the range rate falls)
+        rr = round(-0.2 * n, 2)
+        return [enc.encode(LeaderState(p.v, 0.0)), enc.encode(LeaderRadar(round(p.leader_gap + 0.0, 2), rr)),
+                enc.encode(LeaderPosition(1000.0))] + p.ego()
+
+    got = []
+    for n in range(10):
+        feed(node, frames(n), n * PERIOD)
+        node.tick(n * PERIOD)
+        got.append(rec.states[-1].hv_accel)
+    assert got[:5] == [0.0] * 5  # the window is not full
+    assert got[5:] == pytest.approx([-2.0] * 5, abs=1e-9)
+    # four periods without the leader's radar: the next samples start a new window
+    for n in range(14, 20):
+        feed(node, frames(n), n * PERIOD)
+        node.tick(n * PERIOD)
+        got.append(rec.states[-1].hv_accel)
+    assert got[10:15] == [0.0] * 5 and got[15] == pytest.approx(-2.0, abs=1e-9)

@@ -19,7 +19,7 @@ import pytest
 from codegen import symbolic
 from codegen.model import LinearModel
 from sdhl_runtime.config import DRIVER_SCHEMA, MODELS, DriverModel, SdhlConfig, Vehicle
-from sdhl_runtime.driver_model import branch_moments
+from sdhl_runtime.driver_model import branch_moments, hv_speeds
 from sdhl_runtime.errors import ConfigError
 from sdhl_runtime.solver import DRIVER_PARAMS, IN_V0, driver_vector
 
@@ -215,11 +215,13 @@ def test_the_calibration_propagates_the_symbolic_model(model):
     n, K = 300, 4
     p = np.array([22.0, 0.6, 9.0, 1.5, 0.4, 0.3 if model != "paper" else 0.0, 2.0])
     st = Starts(v=rng.uniform(0.5, 30, n), s=rng.uniform(5, 80, n), a=rng.uniform(-2, 2, n),
-                v_hv=rng.uniform(0, 30, n), V=np.zeros((HORIZON, n)), S=np.zeros((HORIZON, n)),
-                pair_index=np.zeros(n, dtype=int), n_total=n)
+                v_hv=rng.uniform(0, 30, n), a_hv=rng.uniform(-8, 2, n), V=np.zeros((HORIZON, n)),
+                S=np.zeros((HORIZON, n)), pair_index=np.zeros(n, dtype=int), n_total=n)
     names = {"paper": ("v0", "beta", "s_c", "alpha", "sigma0"), "fvdm": ("v0", "beta", "s_c", "alpha", "lam", "sigma0"),
              "ou_fvdm": DRIVER_PARAMS}[model]
-    got = predict(model, {k: np.array([p[DRIVER_PARAMS.index(k)]]) for k in names}, st, K, v.dt)
+    tau_hv = 0.7  # the HV's measured acceleration in the forecast (some HVs stop within the horizon)
+    got = predict(model, {**{k: np.array([p[DRIVER_PARAMS.index(k)]]) for k in names}, "tau_hv": np.array([tau_hv])},
+                  st, K, v.dt)
 
     f = symbolic.leader_moments(config)
     P, X = ca.SX.sym("p", 7), ca.SX.sym("x", 4)
@@ -229,6 +231,7 @@ def test_the_calibration_propagates_the_symbolic_model(model):
     g = ca.Function("g", [P, X], [mean, ca.jacobian(mean, X)])
     for i in range(0, n, 7):
         x = np.array([st.v[i], st.s[i], st.a[i], st.v_hv[i]])
+        hv = hv_speeds(st.v_hv[i], st.a_hv[i], tau_hv, v.dt, K)
         cov = np.zeros((3, 3))
         for k in range(K):
             m, J = (np.array(ca.DM(o)).ravel() for o in g(p, x))
@@ -236,7 +239,7 @@ def test_the_calibration_propagates_the_symbolic_model(model):
             F = np.array([[1.0 + v.dt * dv, v.dt * ds, v.dt * da], [-v.dt, 1.0, 0.0], [dv, ds, da]])
             gn = np.array([v.dt, 0.0, 1.0])
             cov = F @ cov @ F.T + p[4] ** 2 * v.dt * max(x[0], 0.0) * np.outer(gn, gn)
-            x = np.array([max(x[0] + v.dt * m[0], 0.0), x[1] + v.dt * (x[3] - x[0]), m[0], x[3]])
+            x = np.array([max(x[0] + v.dt * m[0], 0.0), x[1] + v.dt * (x[3] - x[0]), m[0], hv[k + 1]])
             assert got.mv[k, 0, i] == pytest.approx(x[0], rel=1e-12, abs=1e-12)
             assert got.ms[k, 0, i] == pytest.approx(x[1], rel=1e-12, abs=1e-12)
             assert [got.pvv[k, 0, i], got.pss[k, 0, i], got.pvs[k, 0, i]] == pytest.approx(

@@ -1,16 +1,18 @@
 """The family of leader models fitted and compared on their multi-step predictive distribution (issue 11).
 
 Every model is what the controller's tree represents: from the measured state of the leader (speed ``v``,
-radar gap ``s``, acceleration ``a``) and the speed ``v_HV`` of the vehicle ahead, which the leader's model holds
-constant, the leader's next acceleration is ``N(mean, sigma0^2 v dt)`` with the mean of
+radar gap ``s``, acceleration ``a``) and the speed ``v_HV`` and causal acceleration ``a_HV`` of the vehicle
+ahead, the leader's next acceleration is ``N(mean, sigma0^2 v dt)`` with the mean of
 :func:`sdhl_runtime.driver_model.branch_moments` (clipped to ``[a_min, a_max]``, where the tree's branch values
 lie), and along the horizon
 
-``a' = mean(v, s, a, v_HV - v) + sigma0 sqrt(v dt) eps``,  ``s' = s + dt (v_HV - v)``,  ``v' = max(v + dt a', 0)``
+``a' = mean(v, s, a, v_HV - v) + sigma0 sqrt(v dt) eps``,  ``s' = s + dt (v_HV - v)``,  ``v' = max(v + dt a', 0)``,
+``v_HV' = max(v_HV + dt a_HV, 0)``,  ``a_HV' = exp(-dt / tau_hv) a_HV``
 
-(the order of :func:`codegen.reference.build_tree`: the gap moves with the parent's speed). The HV's own motion,
-a random walk of its speed of intensity ``sigma_hv`` that the tree does not branch on, adds
-``sigma_hv^2 hv_gap_variance(k)`` to the gap's variance, independent of the leader (every model has it). The
+(the order of :func:`codegen.reference.build_tree`: the gap moves with the parent's speeds; the HV's forecast is
+:func:`sdhl_runtime.driver_model.hv_speeds`). The HV's own motion around that forecast, a random walk of its speed
+of intensity ``sigma_hv`` that the tree does not branch on, adds ``sigma_hv^2 hv_gap_variance(k)`` to the gap's
+variance, independent of the leader. Both HV parameters belong to every model, the floor too. The
 predictive distribution of ``(v_k, s_k)``, ``k = 1..K``, is propagated by moments: the mean by the deterministic
 recursion, the covariance of ``(v, s, a)`` by the Jacobian of that recursion plus the one-step noise (an extended Kalman
 prediction without updates). The tree itself is a discrete (Gauss-Hermite) approximation of the same
@@ -41,7 +43,7 @@ from scipy.signal import savgol_coeffs
 from scipy.stats import norm
 
 from sdhl_runtime.config import MODELS, DriverModel
-from sdhl_runtime.driver_model import hv_gap_variance
+from sdhl_runtime.driver_model import HV_ACCEL_WINDOW_S, hv_gap_variance
 from sdhl_runtime.errors import ConfigError
 
 from ..jobs import progress_bar
@@ -55,16 +57,19 @@ A_MIN, A_MAX = -5.0, 3.0  # the controller's input bounds (config.vehicle), wher
 BOUNDS: dict[str, tuple[float, float]] = {
     "v0": (5.0, 60.0), "beta": (0.005, 8.0), "s_c": (0.5, 60.0), "alpha": (0.0, 8.0),
     "lam": (0.0, 5.0), "tau_r": (0.1, 20.0), "sigma0": (0.01, 10.0), "sigma_hv": (0.005, 5.0),
+    "tau_hv": (0.05, 30.0),
 }
-LOG_SCALED = {"beta", "tau_r", "sigma0", "sigma_hv"}
+LOG_SCALED = {"beta", "tau_r", "sigma0", "sigma_hv", "tau_hv"}
+# the HV's motion (sigma_hv, tau_hv) belongs to every model, the floor too: it is the same forecast of the car ahead
+HV = ("sigma_hv", "tau_hv")
 PARAMS: dict[str, tuple[str, ...]] = {
-    "paper": ("v0", "beta", "s_c", "alpha", "sigma0", "sigma_hv"),
-    "fvdm": ("v0", "beta", "s_c", "alpha", "lam", "sigma0", "sigma_hv"),
-    "ou_fvdm": ("v0", "beta", "s_c", "alpha", "lam", "tau_r", "sigma0", "sigma_hv"),
-    FLOOR: ("sigma0", "sigma_hv"),
+    "paper": ("v0", "beta", "s_c", "alpha", "sigma0", *HV),
+    "fvdm": ("v0", "beta", "s_c", "alpha", "lam", "sigma0", *HV),
+    "ou_fvdm": ("v0", "beta", "s_c", "alpha", "lam", "tau_r", "sigma0", *HV),
+    FLOOR: ("sigma0", *HV),
 }
 START: dict[str, float] = {"v0": 19.65, "beta": 0.5, "s_c": 5.38, "alpha": 2.66, "lam": 0.5, "tau_r": 1.0,
-                           "sigma0": 0.5, "sigma_hv": 0.005}
+                           "sigma0": 0.5, "sigma_hv": 0.005, "tau_hv": 2.0}
 # Where L-BFGS-B starts, per model (the best of the starts is kept). ou_fvdm also starts at a slow relaxation
 # (tau_r = 2 s, a weak OVM term): from the generic start alone it stops in a worse local optimum with tau_r at
 # its upper bound (docs/calibration.md).
@@ -130,12 +135,13 @@ def causal_acceleration(v: np.ndarray, dt: float, window_s: float) -> np.ndarray
 
 @dataclass(frozen=True)
 class Starts:
-    """Prediction starts ``(v, s, a, v_HV)`` and the recorded ``v``, ``s`` 1..K steps later (``V[k-1]``)."""
+    """Prediction starts ``(v, s, a, v_HV, a_HV)`` and the recorded ``v``, ``s`` 1..K steps later (``V[k-1]``)."""
 
     v: np.ndarray
     s: np.ndarray
     a: np.ndarray
     v_hv: np.ndarray
+    a_hv: np.ndarray  # the HV's causal acceleration (the step's IN_A_HV, estimated the node's way)
     V: np.ndarray  # (K, N)
     S: np.ndarray  # (K, N)
     pair_index: np.ndarray
@@ -146,8 +152,8 @@ class Starts:
         return int(self.v.size)
 
     def subset(self, mask: np.ndarray) -> "Starts":
-        return Starts(self.v[mask], self.s[mask], self.a[mask], self.v_hv[mask], self.V[:, mask], self.S[:, mask],
-                      self.pair_index[mask], int(mask.sum()))
+        return Starts(self.v[mask], self.s[mask], self.a[mask], self.v_hv[mask], self.a_hv[mask], self.V[:, mask],
+                      self.S[:, mask], self.pair_index[mask], int(mask.sum()))
 
 
 def prediction_starts(pairs: Sequence[Pair], horizon: int, stride: int, v_min: float,
@@ -158,15 +164,18 @@ def prediction_starts(pairs: Sequence[Pair], horizon: int, stride: int, v_min: f
     n_total = 0
     for j, p in enumerate(pairs):
         a = causal_acceleration(p.v_follower, p.dt, accel_window_s)
-        first = int(np.argmax(np.isfinite(a))) if np.isfinite(a).any() else p.n
+        # the HV's speed is the leader's plus its range rate in the node, the recorded front car's here
+        a_hv = causal_acceleration(p.v_leader, p.dt, HV_ACCEL_WINDOW_S)
+        known = np.isfinite(a) & np.isfinite(a_hv)
+        first = int(np.argmax(known)) if known.any() else p.n
         idx = np.arange(first, p.n - horizon, stride)
         n_total += idx.size
         idx = idx[p.v_follower[idx] >= v_min]
         fut = idx[None, :] + np.arange(1, horizon + 1)[:, None]
-        parts.append((p.v_follower[idx], p.gap[idx], a[idx], p.v_leader[idx], p.v_follower[fut], p.gap[fut],
-                      np.full(idx.size, j)))
-    cat = [np.concatenate([q[i] for q in parts], axis=-1) for i in range(7)]
-    return Starts(cat[0], cat[1], cat[2], cat[3], cat[4], cat[5], cat[6].astype(int), n_total)
+        parts.append((p.v_follower[idx], p.gap[idx], a[idx], p.v_leader[idx], a_hv[idx], p.v_follower[fut],
+                      p.gap[fut], np.full(idx.size, j)))
+    cat = [np.concatenate([q[i] for q in parts], axis=-1) for i in range(8)]
+    return Starts(*cat[:7], cat[7].astype(int), n_total)
 
 
 # --- the predictive moments ---------------------------------------------------------------------------------
@@ -198,7 +207,12 @@ def predict(kind: str, values: dict[str, np.ndarray], st: Starts, horizon: int, 
     v = np.broadcast_to(st.v[None, :], shape).copy()
     s = np.broadcast_to(st.s[None, :], shape).copy()
     a = np.broadcast_to(st.a[None, :], shape).copy()
-    v_hv = st.v_hv[None, :]
+    # the HV's predicted speed: its measured acceleration decaying by exp(-dt / tau_hv) per step, stopping at 0
+    # (sdhl_runtime.driver_model.hv_speeds); without tau_hv it keeps its speed
+    v_hv = np.broadcast_to(st.v_hv[None, :], shape).copy()
+    tau_hv = values.get("tau_hv")
+    rho_hv = np.exp(-dt / tau_hv)[:, None] if tau_hv is not None else np.zeros((1, 1))
+    a_hv = st.a_hv[None, :] * (1.0 if tau_hv is not None else 0.0)
     z = np.zeros(shape)
     pvv, pss, paa, pvs, pva, psa = z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy()
     if kind != FLOOR:
@@ -244,6 +258,8 @@ def predict(kind: str, values: dict[str, np.ndarray], st: Starts, horizon: int, 
         pvv, pvs, pva, pss, psa, paa = n_vv, n_vs, n_va, n_ss, n_sa, n_aa
         s = s + dt * (v_hv - v)
         v = np.maximum(v + dt * mean, 0.0)
+        v_hv = np.maximum(v_hv + dt * a_hv, 0.0)
+        a_hv = a_hv * rho_hv
         a = mean
         for arr, val in zip(out, (v, s, pvv, pss + hv2 * hv_gap_variance(k + 1, dt), pvs)):
             arr[k] = val

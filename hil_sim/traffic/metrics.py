@@ -346,7 +346,8 @@ Z90 = 1.6448536269514722  # Phi^-1(0.95)
 
 
 def tree_prediction(tree: Mapping[str, Sequence[float]], steps: int, dt: float, v_background: float,
-                    a_leader_now: float, hv_gap_var: float = 0.0) -> tuple[float, float, float, float, int]:
+                    a_leader_now: float, hv_gap_var: float = 0.0,
+                    hv_speeds: Sequence[float] | None = None) -> tuple[float, float, float, float, int]:
     """The leader's speed and radar gap ``steps * dt`` ahead as the scenario tree represents them:
     ``(mean_v, sd_v, mean_gap, sd_gap, deepest_depth)``.
 
@@ -354,7 +355,8 @@ def tree_prediction(tree: Mapping[str, Sequence[float]], steps: int, dt: float, 
     realisation probability; a shallower node carries its *residual* mass, its probability minus that of its
     children in the tree (the branches the best-first growth did not add, or pruned), extrapolated from its depth
     to ``steps`` with its leader acceleration held (the transition into it; the measured one at the root), the
-    speed stopping at 0, and the background HV at its current speed ``v_background`` (as in the prediction). The
+    speed stopping at 0, and the background HV at its current speed ``v_background``, or, given ``hv_speeds``
+    (its predicted speed at depths ``0..steps``, ``sdhl_runtime.driver_model.hv_speeds``), moving as predicted. The
     masses telescope to the root's probability 1, so every branch of the tree counts once. Nodes deeper than
     ``steps`` are not used. The mixture is summarised by its mean and standard deviation (moment matching);
     ``hv_gap_var``, the variance the HV's own motion adds to the gap (independent of the leader's branches, see
@@ -384,7 +386,12 @@ def tree_prediction(tree: Mapping[str, Sequence[float]], steps: int, dt: float, 
     t_run = np.minimum(tau, t_stop)
     v_end = np.maximum(v + a * t_run, 0.0)
     travelled = v * t_run + 0.5 * a * t_run * t_run
-    gap_end = gap + v_background * tau - travelled
+    # the HV's distance from each depth to ``steps``: at its speed, plus what its predicted speeds add
+    extra = np.zeros(steps + 1)
+    if hv_speeds is not None:
+        hv = np.asarray(hv_speeds, dtype=float)[:steps + 1]
+        extra[:steps] = np.cumsum((dt * (hv[:steps] - v_background))[::-1])[::-1]
+    gap_end = gap + (v_background * tau + extra[np.minimum(depth, steps)]) - travelled
     mv = float(w @ v_end)
     mg = float(w @ gap_end)
     sv = math.sqrt(max(float(w @ (v_end - mv) ** 2), 0.0))

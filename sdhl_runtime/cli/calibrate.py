@@ -148,7 +148,7 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
     # noise level the paper's fixed intervals would put almost all mass in one or two of them.
     driver = driver_of(chosen, result.fits[chosen]["params"])
     driver_json = {f: getattr(driver, f) for f in ("model", "v0", "beta", "s_c", "alpha", "lam", "tau_r", "sigma0",
-                                                   "sigma_hv", "intervals")}
+                                                   "sigma_hv", "tau_hv", "intervals")}
     driver_json.update(branching="gauss_hermite", branches=3)
     from hil_sim.calib.calib_family import summary_rows
 
@@ -172,7 +172,8 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
             "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             "objective": "mean over starts and k = 1..K of the bivariate Gaussian NLL of the recorded (v_k, s_k) "
                          "under the model's moment-propagated predictive distribution (the HV's speed a random "
-                         "walk of intensity sigma_hv around its measured value), "
+                         "walk of intensity sigma_hv around its forecast: its measured acceleration decaying with "
+                         "time constant tau_hv), "
                          f"measurement-noise floor {settings.obs_sd_v} m/s, {settings.obs_sd_s} m",
         },
         "scores": {"chosen": chosen, "criterion": "beats const_accel on more of cross-validated 1 s gap RMSE and "
