@@ -424,7 +424,7 @@ def test_a_braking_hv_makes_the_leader_brake_in_the_prediction_and_the_follower_
     keeps its speed. Without ``tau_hv`` the step ignores the input (bit for bit)."""
     s = ControllerInput(1, 15.0, 0.0, 15.0, 0.0, 15.0, 25.0, 0.0, 15.0, 0.0, 15.0)
     braking = dataclasses.replace(s, hv_accel=-4.0)
-    calibrated = load_driver_params("calibrated")
+    calibrated = load_driver_params("calibrated").with_driver(tau_hv=0.0)
     with_hv = controller(calibrated.with_driver(tau_hv=2.0))
     steady, brake = with_hv.step(s), with_hv.step(braking)
     assert brake.ok and steady.ok

@@ -93,10 +93,10 @@ class FamilySettings:
     # Measurement-noise floors of the predictive distribution of the *recorded* values; without them the one-step
     # gap (deterministic in the model) and artefacts of the records dominate the likelihood (docs/calibration.md:
     # 0.02/0.02 without the HV's motion gave degenerate fits). The recorded gap's one-step residual is 3-4 mm (the
-    # records are smoothed); 0.03 m, three steps of the CAN resolution, leaves the spread from 0.3 s on to the
-    # model (0.10 m, the earlier floor, alone exceeded the 0.5 s gap error and over-covered it: docs/calibration.md)
+    # records are smoothed); 0.01 m is one step of the CAN resolution. With the HV's forecast (tau_hv) the 0.5 s
+    # gap error is 0.025 m RMS, and the earlier 0.03 m alone over-covered it (docs/calibration.md)
     obs_sd_v: float = 0.05  # m/s
-    obs_sd_s: float = 0.03  # m
+    obs_sd_s: float = 0.01  # m
     maxiter: int = 60
     progress: bool = True
 

@@ -469,8 +469,9 @@ class LeaderPredictions:
         rows = np.array([r for r in self.rows if r[0] >= n0 and r[0] + self.steps <= last], dtype=float)
         out: dict[str, Any] = {"horizon_s": self.horizon_s, "scored_steps": int(rows.shape[0]),
                                "distribution": "point (one-branch tree): not scored" if controller == "baseline"
-                               else "tree residual-mass mixture, moment-matched Gaussian, the gap's spread with "
-                               "the HV's own motion (driver.sigma_hv)"}
+                               else "tree residual-mass mixture, moment-matched Gaussian, the HV moving as "
+                               "forecast (driver.tau_hv), the gap's spread with the HV's motion around it "
+                               "(driver.sigma_hv)"}
         names = ("v_leader", "radar_gap")
         if rows.shape[0] == 0:
             return {**out, **{k: None for k in ("nll_1s", "coverage50_1s", "coverage90_1s", "rmse_1s")}}

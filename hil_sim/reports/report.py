@@ -641,8 +641,9 @@ def _human_lines(doc: dict[str, Any]) -> list[str]:
     row("contacts of the replayed leader with its recorded front car", lambda c: f"{c.get('leader_contacts', '–')}")
     L.append("")
     L += ["Leader prediction 1 s ahead, as follower 1's tree represents it after each step (mixture of the tree's "
-          "nodes, residual mass of shallow nodes extrapolated at held acceleration, moment-matched Gaussian, the "
-          "gap's variance with the HV's own motion (driver.sigma_hv) added; "
+          "nodes, residual mass of shallow nodes extrapolated at held acceleration, the HV moving as forecast "
+          "(driver.tau_hv), moment-matched Gaussian, the gap's variance with the HV's motion around that "
+          "forecast (driver.sigma_hv) added; "
           "docs/evaluation.md), scored against the recorded leader 1 s later; step-weighted over windows. The "
           "baseline's one-branch tree is a point: only its RMSE is scored.", "",
           "| score | SDHL speed | SDHL gap | baseline speed | baseline gap |", "|---|---|---|---|---|"]
