@@ -206,11 +206,13 @@ def test_rerun_resumes_and_redoes_only_missing_runs(campaign: Path, build_dir: P
 
 def test_interrupted_campaign_keeps_finished_runs_and_resumes(build_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    # 12 runs: enough that the interrupt lands mid-campaign even when a loaded machine is slow to poll
-    args = ["--grid", "paper", "--cells", "case1_a1_r1", "--seeds", "6", "--duration", "30", "--out", str(out),
+    args = ["--grid", "paper", "--cells", "case1_a1_r1", "--seeds", "3", "--duration", "30", "--out", str(out),
             "--workers", "1", "--tree-sizes", "50", "--build-dir", str(build_dir), "--no-progress", "--no-figures"]
+    # Ctrl-C's default action in the child, whatever this process inherited: a shell without job control starts
+    # background commands with SIGINT ignored, and an ignored SIGINT survives exec (Python then never raises
+    # KeyboardInterrupt)
     proc = subprocess.Popen([SDHL, "evaluate", *args], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not list((out / "runs").glob("*.json")) and time.monotonic() < deadline:
         time.sleep(0.05)
@@ -219,13 +221,13 @@ def test_interrupted_campaign_keeps_finished_runs_and_resumes(build_dir: Path, t
     assert proc.returncode == 130, err
     assert "rerun the same command to resume" in err
     saved = {p.name for p in (out / "runs").glob("*.json")}
-    assert 1 <= len(saved) < 12
+    assert 1 <= len(saved) < 6
     for p in (out / "runs").glob("*.json"):
         assert json.loads(p.read_text())["metrics"]["partial"] is False
     again = run_cli(*args, "--json")
     assert again.returncode == 0, again.stderr
     summary = json.loads(again.stdout)
-    assert summary["runs_reused"] == len(saved) and summary["runs_executed_now"] == 12 - len(saved)
+    assert summary["runs_reused"] == len(saved) and summary["runs_executed_now"] == 6 - len(saved)
 
 
 @pytest.mark.filterwarnings("ignore::ResourceWarning", "ignore::UserWarning")
