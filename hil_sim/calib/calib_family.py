@@ -211,8 +211,8 @@ def predict(kind: str, values: dict[str, np.ndarray], st: Starts, horizon: int, 
     # (sdhl_runtime.driver_model.hv_speeds); without tau_hv it keeps its speed
     v_hv = np.broadcast_to(st.v_hv[None, :], shape).copy()
     tau_hv = values.get("tau_hv")
-    rho_hv = np.exp(-dt / tau_hv)[:, None] if tau_hv is not None else np.zeros((1, 1))
-    a_hv = st.a_hv[None, :] * (1.0 if tau_hv is not None else 0.0)
+    a_hv = st.a_hv[None, :] if tau_hv is not None else np.zeros((1, 1))
+    rho_hv = np.exp(-dt / tau_hv)[:, None] if tau_hv is not None else 1.0
     z = np.zeros(shape)
     pvv, pss, paa, pvs, pva, psa = z.copy(), z.copy(), z.copy(), z.copy(), z.copy(), z.copy()
     if kind != FLOOR:
