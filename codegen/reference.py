@@ -116,12 +116,31 @@ def build_tree(config: SdhlConfig, s: ControllerInput) -> ReferenceTree:
                 heapq.heappush(heap, (-pi, seq, node, p, a))
                 seq += 1
 
+    # quadrature branching keeps the nodes the full horizon needs: best-first growth stops once the budget left is
+    # what extends the deepest level to depth N, and that is spent on the chain of most probable children from the
+    # most probable deepest node (without it, 3-point trees stop at depth 9 of 10 at 50 nodes)
+    reserve = config.driver.branching == "gauss_hermite"
     push_children(0)
     while t.n < config.n_nodes and heap:
+        if reserve and config.n_nodes - t.n <= N - t.max_depth:
+            break
         neg_pi, _, parent, p, a = heapq.heappop(heap)
         d = t.depth[parent] + 1
         node = add(parent, p, -neg_pi, a, predecessor_accel(s, d, a))
         push_children(node)
+    if reserve and t.n < config.n_nodes and t.max_depth < N:
+        deepest = [i for i in range(t.n) if t.depth[i] == t.max_depth]
+        node = max(deepest, key=lambda i: (t.prob[i], -i))
+        while t.n < config.n_nodes and t.depth[node] < N:
+            probs, values = branch_distribution(config.driver, t.v_leader[node], t.radar_gap[node], veh.dt,
+                                                veh.a_min, veh.a_max, t.a_leader[node],
+                                                v_hv[t.depth[node]] - t.v_leader[node])
+            k = max(range(len(probs)), key=lambda i: (probs[i], -i))
+            if not t.prob[node] * probs[k] >= PROB_FLOOR:
+                break
+            node = add(node, probs[k], t.prob[node] * probs[k], values[k],
+                       predecessor_accel(s, t.depth[node] + 1, values[k]))
+            push_children(node)
     return t
 
 

@@ -214,6 +214,28 @@ static void predict_hv(ws_t *w, const double *in) {
     for (k = PRED_STEPS - 1; k >= 0; --k) w->hv_extra[k] = w->hv_extra[k + 1] + DT * (w->v_hv[k] - w->v_hv[0]);
 }
 
+/* Quadrature branching: the budget best-first growth left (just what the horizon needs) goes to the chain of most
+ * probable children (largest weight, the first of equal ones) from the most probable node at the deepest level (the
+ * first of equal ones), down to depth N. */
+static void extend_to_horizon(ws_t *w, const double *in) {
+    int node = -1, i;
+    for (i = 0; i < w->n_nodes; ++i)
+        if (w->depth[i] == w->depth_max && (node < 0 || w->prob[i] > w->prob[node])) node = i;
+    while (w->n_nodes < NMAX && w->depth[node] < N_H) {
+        double mean = w->kid_mean[node], sd = w->kid_sd[node], p_best = -1.0, a;
+        int k = 0, n = w->n_nodes;
+        for (i = 0; i < M_INT; ++i) {
+            double p = sd <= SIGMA_FLOOR ? (i == (M_INT - 1) / 2 ? 1.0 : 0.0) : GH_W[i];
+            if (p > p_best) p_best = p, k = i;
+        }
+        if (!(w->prob[node] * p_best >= PROB_FLOOR)) return;
+        a = clampd(sd <= SIGMA_FLOOR ? mean : mean + sd * GH_Z[k], AMIN, AMAX);
+        add_node(w, node, p_best, w->prob[node] * p_best, a, pred_accel(in, w->depth[node] + 1, a));
+        push_children(w, n);
+        node = n;
+    }
+}
+
 void grow_tree(ws_t *w, const double *in) {
     const int first = (int)in[IN_FOLLOWER] == 1;
     int k;
@@ -241,8 +263,15 @@ void grow_tree(ws_t *w, const double *in) {
     w->cand_n = 0;
     push_children(w, 0);
     while (w->n_nodes < NMAX && w->heap_n > 0) {
-        int c = w->heap[0].cand, n = w->n_nodes, d = w->depth[w->cand_parent[c]] + 1, next = w->cand_next[c];
-        double a = cand_value(w, c);
+        int c, n, d, next;
+        double a;
+        /* quadrature branching keeps the nodes the full horizon needs (reference.build_tree) */
+        if (BRANCHING == 1 && NMAX - w->n_nodes <= N_H - w->depth_max) break;
+        c = w->heap[0].cand;
+        n = w->n_nodes;
+        d = w->depth[w->cand_parent[c]] + 1;
+        next = w->cand_next[c];
+        a = cand_value(w, c);
         if (next >= 0) {
             struct heap_entry e = {w->cand_prob[next], next};
             heap_replace_top(w, e);
@@ -252,6 +281,7 @@ void grow_tree(ws_t *w, const double *in) {
         add_node(w, w->cand_parent[c], w->cand_p[c], w->cand_prob[c], a, pred_accel(in, d, a));
         push_children(w, n);
     }
+    if (BRANCHING == 1) extend_to_horizon(w, in);
 }
 
 /* The tree's leader PRED_STEPS ahead: each node at that depth with its realisation probability, each shallower

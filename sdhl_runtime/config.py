@@ -35,7 +35,7 @@ from typing import Any, Mapping
 
 from .errors import ConfigError
 
-GENERATOR_VERSION = "1.2.0"
+GENERATOR_VERSION = "1.3.0"
 
 
 def finite_number(name: str, value: Any) -> float:

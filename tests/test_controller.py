@@ -438,6 +438,40 @@ def test_a_braking_hv_makes_the_leader_brake_in_the_prediction_and_the_follower_
     assert (a.U, a.prediction, a.objective) == (b.U, b.prediction, b.objective)
 
 
+@pytest.mark.parametrize("nodes", [50, 12])
+def test_quadrature_trees_reach_the_full_horizon(nodes):
+    """Gauss-Hermite branching with the shipped (calibrated) params: the 3-point weights (1/6, 2/3, 1/6) would stop
+    a best-first 50-node tree at depth 9 of 10, leaving the plan's last input without a node. The tree grows
+    best-first until the nodes left are what the horizon needs, then spends them on the chain of most probable
+    children from the most probable deepest node: every tree reaches depth N with every node of the budget, its
+    best-first part is the start of the best-first order (the first nodes of a 200-node tree), and the compiled
+    tree equals the reference node for node."""
+    config = load_driver_params("calibrated").with_nodes(nodes)
+    N = config.tree.horizon
+    ctrl = controller(config)
+    wide = config.with_nodes(200)
+    for s in STATES[:40]:
+        r = ctrl.step(s)
+        assert r.ok and r.depth == N and len(r.U) == N
+        tree, ref = ctrl.tree(), build_tree(config, s)
+        assert tree["parent"] == ref.parent and max(ref.depth) == N
+        np.testing.assert_allclose(tree["prob"], ref.prob, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(tree["a_leader"], ref.a_leader, rtol=1e-12, atol=1e-12)
+        if len(ref.parent) < nodes:  # a standing leader has no spread: one branch per node, a chain
+            assert all(p == 1.0 for p in ref.p_branch) and len(ref.parent) == N + 1
+            continue
+        # the chain: the trailing nodes whose parent is the node before them, each at the largest weight
+        k = nodes - 1
+        while ref.parent[k] == k - 1 and ref.depth[k - 1] >= max(ref.depth[:k - 1]) and k > 1:
+            k -= 1
+        head = ref.parent[k]
+        best_first = build_tree(wide, s)
+        assert best_first.parent[:k] == ref.parent[:k] and best_first.prob[:k] == ref.prob[:k]
+        deepest = [i for i in range(k) if ref.depth[i] == max(ref.depth[:k])]
+        assert head == max(deepest, key=lambda i: (ref.prob[i], -i))
+        assert all(ref.p_branch[i] == pytest.approx(2.0 / 3.0, rel=1e-12) for i in range(k, nodes))
+
+
 def test_gauss_hermite_branches_carry_the_predictive_moments():
     """Quadrature branching: weights sum to one and reproduce the predictive mean and variance (unclipped)."""
     from sdhl_runtime.driver_model import quadrature_branches
@@ -573,8 +607,9 @@ def test_the_calibrated_hinge_weight_does_not_turn_a_short_opening_gap_into_full
     """docs/safety.md, the hinge's weight with per-depth node weights: follower 1 is 6 m inside the desired gap (4 m
     beyond e) at nearly the leader's speed, the leader pulling away (a state of the hard grid's 1 s frame loss).
     No input clears the shortfall within the horizon. With every depth carrying Table 2's M = 1000, the plan is an
-    exact penalty: full braking, then full throttle. The shipped calibrated M = 100 brakes moderately. Both plans
-    are checked against the node-by-node reference."""
+    exact penalty: full braking, then full throttle. The shipped calibrated M = 100 brakes less and never at the
+    bound (-4.56 m/s^2 since the tree reaches the full horizon, -3.1 at depth 9). Both plans are checked against the
+    node-by-node reference."""
     from sdhl_runtime.config import load_driver_params
 
     shipped = load_driver_params("calibrated")
@@ -594,4 +629,4 @@ def test_the_calibrated_hinge_weight_does_not_turn_a_short_opening_gap_into_full
 
     assert shipped.weights.M == 100.0 and shipped.weights.node_weight == "per_depth"
     assert bang_bang(plans["M1000"]) and plans["M1000"][0] <= lo + 1e-6
-    assert not bang_bang(plans["shipped"]) and plans["shipped"][0] >= lo + 1.0
+    assert not bang_bang(plans["shipped"]) and min(plans["shipped"]) > lo + 0.1
