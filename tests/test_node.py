@@ -567,6 +567,27 @@ def test_safety_layer_brakes_below_the_comfort_bound_when_only_that_is_safe(buil
     assert on.safety.slack(cmd_on.accel, 20.0, 25.0, 0.0, 22.0, u_prev=0.0) >= 0.0
 
 
+def test_a_layer_change_below_the_bus_step_is_sent_but_not_counted(build_dir, monkeypatch):
+    """An interior-point solver returns -4.9999999 where the comfort barrier caps at -5: the frame is -5.00 either
+    way, so the step is not an intervention (the hard grid's SDHL follower counted ~1500 such steps standing behind
+    its stopped predecessor, the baseline's exact -5 none). A cap one bus step or more below the candidate is
+    counted."""
+    from sdhl_runtime.safety import Reason, SafetyDecision
+
+    node = ControllerNode(follower_index=1, build_dir=build_dir)
+    frames = closing_frames(can_dbc.Encoder(), v=10.0, gap=20.0, closing=0.0)
+    feed(node, frames, 0)
+    node.tick(0)
+    before = node.stats.safety_interventions
+    cap = SafetyDecision(-5.0, True, Reason.OPENING, True, 3.0, -0.5, 0.0, "")
+    monkeypatch.setattr(type(node.safety), "filter", lambda *a, **k: cap)
+    u, plan = node._safe(-4.9999999, (-4.9999999, -4.0), 0, "fresh")
+    assert u == -5.0 and plan == (-5.0, -4.0) and node.stats.safety_interventions == before
+    u, plan = node._safe(-4.97, (-4.97, -4.0), 0, "fresh")
+    assert u == -5.0 and plan[0] == -5.0 and node.stats.safety_interventions == before + 1
+    assert node.stats.safety_reasons["opening"] >= 1
+
+
 def test_safety_layer_is_silent_in_steady_following_and_broadcasts_its_command(build_dir):
     node = ControllerNode(follower_index=2, build_dir=build_dir)
     p = Platoon(2)
