@@ -52,6 +52,7 @@ from .calib_data import Pair
 FLOOR = "const_accel"
 FAMILY = MODELS + (FLOOR,)
 HORIZON = 10  # steps: the tree's N
+LEADER_ACCEL = ("broadcast", "causal")  # FamilySettings.leader_accel
 A_MIN, A_MAX = -5.0, 3.0  # the controller's input bounds (config.vehicle), where the tree's branches lie
 # Search box of every parameter (unit-box coordinates for the optimiser). Log-scaled ones are marked.
 BOUNDS: dict[str, tuple[float, float]] = {
@@ -90,6 +91,11 @@ class FamilySettings:
     stride: int = 10  # samples between prediction starts (1 s; `--model all` takes ~4 min on 2 idle cores)
     v_min: float = 1.0  # m/s: starts below are left out (the model's spread vanishes at standstill)
     accel_window_s: float = 0.5  # causal estimate of the measured acceleration at a start
+    # the leader's acceleration at a start: "broadcast", the file's acceleration column, i.e. what the leader sends
+    # over V2V and the node feeds the tree (in ../shared/data the speed's central difference, an IMU's reading of
+    # the instantaneous acceleration; the human grid broadcasts the same column), or "causal", the least-squares
+    # slope of the last accel_window_s of speed (what a controller could estimate from speeds alone)
+    leader_accel: str = "broadcast"
     # Measurement-noise floors of the predictive distribution of the *recorded* values; without them the one-step
     # gap (deterministic in the model) and artefacts of the records dominate the likelihood (docs/calibration.md:
     # 0.02/0.02 without the HV's motion gave degenerate fits). The recorded gap's one-step residual is 3-4 mm (the
@@ -112,6 +118,8 @@ class FamilySettings:
             raise ConfigError("--stride", f"must be >= 1, got {self.stride}")
         if not (math.isfinite(self.v_min) and self.v_min > 0):
             raise ConfigError("--v-min", f"must be > 0 m/s, got {self.v_min}")
+        if self.leader_accel not in LEADER_ACCEL:
+            raise ConfigError("--leader-accel", f"must be one of {', '.join(LEADER_ACCEL)}, got {self.leader_accel!r}")
         if not (math.isfinite(self.accel_window_s) and self.accel_window_s > 0):
             raise ConfigError("--accel-window", f"must be > 0 s, got {self.accel_window_s}")
         if self.maxiter < 1:
@@ -157,13 +165,17 @@ class Starts:
 
 
 def prediction_starts(pairs: Sequence[Pair], horizon: int, stride: int, v_min: float,
-                      accel_window_s: float) -> Starts:
+                      accel_window_s: float, leader_accel: str = "broadcast") -> Starts:
     """Starts every ``stride`` samples of every pair (the platoon leader is the pair's recorded *follower*, the
-    vehicle ahead the recorded leader) with ``v >= v_min`` and a full horizon of recorded future."""
+    vehicle ahead the recorded leader) with ``v >= v_min`` and a full horizon of recorded future. The leader's
+    acceleration is its recorded (broadcast) one or the causal slope of its speed (``leader_accel``); the starts are
+    the same either way (the first ``accel_window_s`` of a pair has no causal estimate, nor the HV's)."""
     parts: list[tuple[np.ndarray, ...]] = []
     n_total = 0
     for j, p in enumerate(pairs):
         a = causal_acceleration(p.v_follower, p.dt, accel_window_s)
+        if leader_accel == "broadcast":
+            a = np.where(np.isfinite(a), p.a_follower, np.nan)
         # the HV's speed is the leader's plus its range rate in the node, the recorded front car's here
         a_hv = causal_acceleration(p.v_leader, p.dt, HV_ACCEL_WINDOW_S)
         known = np.isfinite(a) & np.isfinite(a_hv)
@@ -401,8 +413,8 @@ class FamilyResult:
     def to_json(self) -> dict[str, Any]:
         return {"models": list(self.settings.models), "fits": self.fits, "cross_validation": self.cv,
                 "settings": {k: getattr(self.settings, k) for k in ("folds", "seed", "horizon", "stride", "v_min",
-                                                                     "accel_window_s", "obs_sd_v", "obs_sd_s",
-                                                                     "maxiter")},
+                                                                     "accel_window_s", "leader_accel", "obs_sd_v",
+                                                                     "obs_sd_s", "maxiter")},
                 "starts": {"used": self.starts.n, "total": self.starts.n_total},
                 "runtime_s": round(self.runtime_s, 1)}
 
@@ -418,7 +430,8 @@ def compare_family(pairs: Sequence[Pair], settings: FamilySettings) -> FamilyRes
     if not pairs:
         raise ConfigError("--data", "no pairs to calibrate on")
     dt = pairs[0].dt
-    st = prediction_starts(pairs, settings.horizon, settings.stride, settings.v_min, settings.accel_window_s)
+    st = prediction_starts(pairs, settings.horizon, settings.stride, settings.v_min, settings.accel_window_s,
+                           settings.leader_accel)
     if st.n < 20:
         raise ConfigError("--v-min", f"only {st.n} prediction starts at v >= {settings.v_min} m/s")
     fold = _assign_folds(pairs, settings.folds, settings.seed)

@@ -70,6 +70,9 @@ def add_parser(subparsers: Any) -> None:
                    help="--model: prediction horizon in steps (default 10 = 1 s, the tree's)")
     p.add_argument("--stride", type=int, default=10, metavar="SAMPLES",
                    help="--model: samples between prediction starts (default 10)")
+    p.add_argument("--leader-accel", choices=("broadcast", "causal"), default="broadcast",
+                   help="--model: the leader's acceleration at a prediction start: the file's acceleration column, "
+                        "as the leader broadcasts it to the node (default), or the causal 0.5 s slope of its speed")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     add_json(p)
     p.set_defaults(func=run)
@@ -138,7 +141,8 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
     else:
         raise ConfigError("--model", f"must be one of {', '.join(FAMILY[:-1])} or all, got {args.model!r}")
     settings = FamilySettings(models=models, folds=args.folds or 5, seed=args.seed, horizon=args.horizon,
-                              stride=args.stride, v_min=args.v_min, progress=not args.no_progress)
+                              stride=args.stride, v_min=args.v_min, leader_accel=args.leader_accel,
+                              progress=not args.no_progress)
     ids = parse_pair_ids(args.pairs) if args.pairs is not None else None
     pairs = load_pairs(args.data, ids)
     result = compare_family(pairs, settings)
