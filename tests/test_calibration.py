@@ -723,21 +723,21 @@ def test_real_starts_are_the_recorded_follower_behind_the_recorded_leader() -> N
 
 
 def test_the_leaders_acceleration_at_a_start_is_its_broadcast_one_or_the_causal_slope() -> None:
-    """The node feeds the tree the leader's broadcast acceleration (the file's column; the human grid broadcasts
-    it), so the family is fitted on that by default; ``causal`` takes the 0.5 s least-squares slope of its speed
-    instead. The starts are the same either way, and a bad choice is a one-line error."""
+    """By default the family is fitted on the 0.5 s least-squares slope of the leader's speed; ``broadcast`` takes
+    the file's acceleration column (what the leader broadcasts and the node feeds the tree) instead. The starts are
+    the same either way, and a bad choice is a one-line error."""
     t = np.arange(300) * DT
     v = 12.0 + 2.0 * np.sin(0.3 * t)
     a_imu = 0.6 * np.cos(0.3 * t) + 0.05 * np.sin(7.0 * t)  # the speed's derivative plus a ripple only the IMU sees
     pair = Pair(9, "synthetic.csv", t, np.full_like(t, 14.0), v, 30.0 + 0.0 * t, 0.0 * t, a_imu)
-    broadcast = fam.prediction_starts([pair], 10, 5, 1.0, 0.5)
-    causal = fam.prediction_starts([pair], 10, 5, 1.0, 0.5, "causal")
+    broadcast = fam.prediction_starts([pair], 10, 5, 1.0, 0.5, "broadcast")
+    causal = fam.prediction_starts([pair], 10, 5, 1.0, 0.5)
     assert broadcast.n == causal.n > 40 and np.array_equal(broadcast.v, causal.v)
     idx = [int(np.flatnonzero(np.isclose(v, x))[0]) for x in broadcast.v[:10]]
     assert np.array_equal(broadcast.a[:10], a_imu[idx])
     np.testing.assert_allclose(causal.a[:10], fam.causal_acceleration(v, DT, 0.5)[idx])
     assert np.abs(causal.a - broadcast.a).max() > 0.04  # the slope lags the speed's derivative by 0.25 s
-    assert fam.FamilySettings(progress=False).leader_accel == "broadcast"
+    assert fam.FamilySettings(progress=False).leader_accel == "causal"
     with pytest.raises(ConfigError, match="--leader-accel"):
         fam.FamilySettings(leader_accel="filtered")
 

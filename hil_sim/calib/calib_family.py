@@ -91,11 +91,12 @@ class FamilySettings:
     stride: int = 10  # samples between prediction starts (1 s; `--model all` takes ~4 min on 2 idle cores)
     v_min: float = 1.0  # m/s: starts below are left out (the model's spread vanishes at standstill)
     accel_window_s: float = 0.5  # causal estimate of the measured acceleration at a start
-    # the leader's acceleration at a start: "broadcast", the file's acceleration column, i.e. what the leader sends
-    # over V2V and the node feeds the tree (in ../shared/data the speed's central difference, an IMU's reading of
-    # the instantaneous acceleration; the human grid broadcasts the same column), or "causal", the least-squares
-    # slope of the last accel_window_s of speed (what a controller could estimate from speeds alone)
-    leader_accel: str = "broadcast"
+    # the leader's acceleration at a start: "causal", the least-squares slope of the last accel_window_s of speed
+    # (what a controller could estimate from speeds alone), or "broadcast", the file's acceleration column, i.e.
+    # what the leader sends over V2V and the node feeds the tree (in ../shared/data the speed's central difference;
+    # the human grid broadcasts the same column). "broadcast" predicts better offline but fits a smaller sigma0 and
+    # a longer tau_r, and the controller built on it is rougher on the human grid (docs/calibration.md)
+    leader_accel: str = "causal"
     # Measurement-noise floors of the predictive distribution of the *recorded* values; without them the one-step
     # gap (deterministic in the model) and artefacts of the records dominate the likelihood (docs/calibration.md:
     # 0.02/0.02 without the HV's motion gave degenerate fits). The recorded gap's one-step residual is 3-4 mm (the
@@ -165,7 +166,7 @@ class Starts:
 
 
 def prediction_starts(pairs: Sequence[Pair], horizon: int, stride: int, v_min: float,
-                      accel_window_s: float, leader_accel: str = "broadcast") -> Starts:
+                      accel_window_s: float, leader_accel: str = "causal") -> Starts:
     """Starts every ``stride`` samples of every pair (the platoon leader is the pair's recorded *follower*, the
     vehicle ahead the recorded leader) with ``v >= v_min`` and a full horizon of recorded future. The leader's
     acceleration is its recorded (broadcast) one or the causal slope of its speed (``leader_accel``); the starts are

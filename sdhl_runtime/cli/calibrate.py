@@ -70,9 +70,9 @@ def add_parser(subparsers: Any) -> None:
                    help="--model: prediction horizon in steps (default 10 = 1 s, the tree's)")
     p.add_argument("--stride", type=int, default=10, metavar="SAMPLES",
                    help="--model: samples between prediction starts (default 10)")
-    p.add_argument("--leader-accel", choices=("broadcast", "causal"), default="broadcast",
-                   help="--model: the leader's acceleration at a prediction start: the file's acceleration column, "
-                        "as the leader broadcasts it to the node (default), or the causal 0.5 s slope of its speed")
+    p.add_argument("--leader-accel", choices=("causal", "broadcast"), default="causal",
+                   help="--model: the leader's acceleration at a prediction start: the causal 0.5 s slope of its "
+                        "speed (default), or the file's acceleration column, as the leader broadcasts it")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     add_json(p)
     p.set_defaults(func=run)
