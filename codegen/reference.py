@@ -128,7 +128,7 @@ def build_tree(config: SdhlConfig, s: ControllerInput) -> ReferenceTree:
         d = t.depth[parent] + 1
         node = add(parent, p, -neg_pi, a, predecessor_accel(s, d, a))
         push_children(node)
-    if reserve and t.n < config.n_nodes and t.max_depth < N:
+    if reserve:
         deepest = [i for i in range(t.n) if t.depth[i] == t.max_depth]
         node = max(deepest, key=lambda i: (t.prob[i], -i))
         while t.n < config.n_nodes and t.depth[node] < N:

@@ -6,6 +6,15 @@
 
 static double edge(int i) { return i == M_INT ? AMAX : AMIN + i * ((AMAX - AMIN) / M_INT); }
 
+/* Gauss-Hermite branch i (BRANCHING 1): its weight and its acceleration; a leader at standstill (no spread) has one
+ * branch, the central one, at the mean */
+static double gh_weight(double sd, int i) {
+    return sd <= SIGMA_FLOOR ? (i == (M_INT - 1) / 2 ? 1.0 : 0.0) : GH_W[i];
+}
+static double gh_value(double mean, double sd, int i) {
+    return clampd(sd <= SIGMA_FLOOR ? mean : mean + sd * GH_Z[i], AMIN, AMAX);
+}
+
 /* A leader at (or numerically below) standstill has no diffusion: all mass goes to the interval holding the mean. */
 static void degenerate_probs(double mean, double *prob) {
     int i, taken = 0;
@@ -34,8 +43,8 @@ void ${prefix}_discretise(double mean, double sd, double *prob, double *value) {
     int i;
     if (BRANCHING == 1) {
         for (i = 0; i < M_INT; ++i) {
-            prob[i] = sd <= SIGMA_FLOOR ? (i == (M_INT - 1) / 2 ? 1.0 : 0.0) : GH_W[i];
-            value[i] = clampd(sd <= SIGMA_FLOOR ? mean : mean + sd * GH_Z[i], AMIN, AMAX);
+            prob[i] = gh_weight(sd, i);
+            value[i] = gh_value(mean, sd, i);
         }
         return;
     }
@@ -124,7 +133,7 @@ static void push_children(ws_t *w, int node) {
     w->kid_mean[node] = mean;
     w->kid_sd[node] = sd;
     if (BRANCHING == 1) {
-        for (i = 0; i < M_INT; ++i) p[i] = sd <= SIGMA_FLOOR ? (i == (M_INT - 1) / 2 ? 1.0 : 0.0) : GH_W[i];
+        for (i = 0; i < M_INT; ++i) p[i] = gh_weight(sd, i);
     } else if (sd <= SIGMA_FLOOR) {
         degenerate_probs(mean, p);
     } else {
@@ -153,7 +162,7 @@ static void push_children(ws_t *w, int node) {
 static double cand_value(const ws_t *w, int c) {
     int par = w->cand_parent[c], i = w->cand_int[c];
     double mean = w->kid_mean[par], sd = w->kid_sd[par], tail_lo, tail_hi;
-    if (BRANCHING == 1) return clampd(sd <= SIGMA_FLOOR ? mean : mean + sd * GH_Z[i], AMIN, AMAX);
+    if (BRANCHING == 1) return gh_value(mean, sd, i);
     if (sd <= SIGMA_FLOOR) return clampd(mean, edge(i), edge(i + 1));
     tail_lo = i == 0 ? upper_tail((edge(0) - mean) / sd) : w->kid_tail[par][i];
     tail_hi = i == M_INT - 1 ? upper_tail((edge(M_INT) - mean) / sd) : w->kid_tail[par][i + 1];
@@ -222,14 +231,14 @@ static void extend_to_horizon(ws_t *w, const double *in) {
     for (i = 0; i < w->n_nodes; ++i)
         if (w->depth[i] == w->depth_max && (node < 0 || w->prob[i] > w->prob[node])) node = i;
     while (w->n_nodes < NMAX && w->depth[node] < N_H) {
-        double mean = w->kid_mean[node], sd = w->kid_sd[node], p_best = -1.0, a;
+        double sd = w->kid_sd[node], p_best = -1.0, a;
         int k = 0, n = w->n_nodes;
         for (i = 0; i < M_INT; ++i) {
-            double p = sd <= SIGMA_FLOOR ? (i == (M_INT - 1) / 2 ? 1.0 : 0.0) : GH_W[i];
+            double p = gh_weight(sd, i);
             if (p > p_best) p_best = p, k = i;
         }
         if (!(w->prob[node] * p_best >= PROB_FLOOR)) return;
-        a = clampd(sd <= SIGMA_FLOOR ? mean : mean + sd * GH_Z[k], AMIN, AMAX);
+        a = gh_value(w->kid_mean[node], sd, k);
         add_node(w, node, p_best, w->prob[node] * p_best, a, pred_accel(in, w->depth[node] + 1, a));
         push_children(w, n);
         node = n;

@@ -556,18 +556,13 @@ class ControllerNode:
             return command, ((command,) + tuple(plan[1:])) if plan else plan
         # down to the bus's step (toward braking), never below the capacity: a smaller command is certified too
         u = min(_round_down(d.u, layer.params.a_emergency), layer.params.a_max)
-        if d.certified and u == _round_down(command, layer.params.a_emergency):
-            # a change below the bus's step (an interior-point solver's -4.9999999 against the comfort cap of -5):
-            # the frame is the candidate's rounded down, as without the change, and is not counted as an intervention
-            if d.slack < st.safety_min_slack:
-                st.safety_min_slack = d.slack
-            if plan:
-                plan = (u,) + tuple(plan[1:])
-            return u, plan
-        st.safety_interventions += 1
-        st.safety_reasons[d.reason.value] += 1
-        if u < self.config.vehicle.a_min:
-            st.safety_emergency += 1
+        # a certified change below the bus's step (an interior-point solver's -4.9999999 against the comfort cap of
+        # -5) sends the candidate's frame rounded down, as without the change: it is not counted as an intervention
+        if not (d.certified and u == _round_down(command, layer.params.a_emergency)):
+            st.safety_interventions += 1
+            st.safety_reasons[d.reason.value] += 1
+            if u < self.config.vehicle.a_min:
+                st.safety_emergency += 1
         if d.certified:
             if d.slack < st.safety_min_slack:
                 st.safety_min_slack = d.slack

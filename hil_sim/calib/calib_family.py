@@ -52,7 +52,7 @@ from .calib_data import Pair
 FLOOR = "const_accel"
 FAMILY = MODELS + (FLOOR,)
 HORIZON = 10  # steps: the tree's N
-LEADER_ACCEL = ("broadcast", "causal")  # FamilySettings.leader_accel
+LEADER_ACCEL = ("causal", "broadcast")  # FamilySettings.leader_accel
 A_MIN, A_MAX = -5.0, 3.0  # the controller's input bounds (config.vehicle), where the tree's branches lie
 # Search box of every parameter (unit-box coordinates for the optimiser). Log-scaled ones are marked.
 BOUNDS: dict[str, tuple[float, float]] = {
