@@ -39,9 +39,12 @@ shaper starts from it. ``stats.safety_interventions`` counts the steps it change
 ``stats.safety_reasons``; ``stats.safety_min_slack`` is the smallest certified slack (m) it saw. Without fresh ego
 sensors (none yet, stale or lost: mode STOP) there is nothing current to certify with: the command passes (the
 controlled stop is the reaction; a layer certifying on a 0.3-1 s old sample would brake at the capacity on every
-sensor dropout at speed) and ``stats.safety_skipped`` counts the step. The layer does not cover a controller that
-hangs (no step, no command: the actuator's own timeout must act) nor an actuator that does not follow
-(docs/safety.md).
+sensor dropout at speed) and ``stats.safety_skipped`` counts the step. The lag the layer assumes is the model's
+until the actuator monitor identifies a slower one; before any step has shown the actuator's lag at all, a
+predecessor braking harder than ``a_min`` (V2V, or the radar's two-period slope without it) also gets the
+certificate under ``SafetyParams.unverified_lag``, and the smaller command is sent (``stats.safety_unverified_lag``).
+The layer does not cover a controller that hangs (no step, no command: the actuator's own timeout must act) nor an
+actuator that does not follow (docs/safety.md).
 
 Beyond E2E, every frame the node uses passes the physical plausibility checks of
 :mod:`sdhl_runtime.plausibility` (per frame on arrival, before the counter check; across messages once per step,
@@ -158,6 +161,7 @@ class NodeStats:
     safety_skipped: int = 0  # steps with the layer on but no usable ego sensors to check with
     safety_min_slack: float = math.inf  # m: smallest certified slack (worst-case gap minus d0) of an applied command
     safety_assumed_lag: float = math.nan  # s: the largest actuator lag the layer assumed (model's unless identified)
+    safety_unverified_lag: int = 0  # steps whose command the unverified lag lowered (docs/safety.md)
 
 
 class ControllerNode:
@@ -221,6 +225,9 @@ class ControllerNode:
                                        resolution=_COMMAND_RESOLUTION)
         self.lead = LeadAccelEstimate(max_dt=1.5 * period_s)  # the predecessor's acceleration, for ACC
         self._lead_sample: Sample | None = None
+        # the predecessor's braking from the radar alone (the slope of ego speed + range rate over two periods), for
+        # the safety layer's unverified-lag rule when its V2V acceleration is missing (docs/safety.md)
+        self.pred_slope = WindowSlope(window_s=2.0 * period_s, period_s=period_s, max_gap_s=1.5 * period_s)
         # the background HV's acceleration (the step's IN_A_HV): the slope of its speed, the leader's broadcast
         # speed plus its radar range rate, over the last driver_model.HV_ACCEL_WINDOW_S
         self.hv = WindowSlope(period_s=period_s, max_gap_s=(self.timing.stale_periods + 0.5) * period_s)
@@ -543,9 +550,21 @@ class ControllerNode:
             if at <= sampled:
                 break
         h = _SENSOR_HALF_STEP
-        d = layer.filter(command, max(ego.radar_gap - h, 0.0), ego.speed + h, ego.accel + h,
-                         max(ego.speed + rr.radar_range_rate - 2.0 * h, 0.0), a_pred,
-                         u_prev=u_prev, age=age, v_pred_age=v_pred_age)
+        inputs = (max(ego.radar_gap - h, 0.0), ego.speed + h, ego.accel + h,
+                  max(ego.speed + rr.radar_range_rate - 2.0 * h, 0.0), a_pred)
+        d = layer.filter(command, *inputs, u_prev=u_prev, age=age, v_pred_age=v_pred_age)
+        # Before any excited step has shown the actuator's lag, a predecessor braking harder than the comfort bound
+        # (by V2V, or by the radar when V2V is missing) is met as if the actuator were as slow as unverified_lag:
+        # the smaller command of the two certificates (docs/safety.md, "Before the lag is seen")
+        tracker = self.lag_tracker
+        if tracker is not None and not tracker.verified and layer.params.unverified_lag > layer.tau_a:
+            braking = a_pred if math.isfinite(a_pred) else self.pred_slope.value
+            if braking is not None and braking < layer.params.a_min:
+                slow = layer.filter(command, *inputs, u_prev=u_prev, age=age, v_pred_age=v_pred_age,
+                                    tau=layer.params.unverified_lag)
+                if slow.u < d.u:
+                    d = slow
+                    st.safety_unverified_lag += 1
         self.last_safety = d
         if not d.intervened:
             if d.certified and d.slack < st.safety_min_slack:
@@ -596,6 +615,7 @@ class ControllerNode:
             return
         self._lead_sample = cur
         self.lead.update(cur.at_ns / 1e9, cur.message.radar_range_rate, ego.accel)  # type: ignore[attr-defined]
+        self.pred_slope.update(cur.at_ns / 1e9, ego.speed + cur.message.radar_range_rate)  # type: ignore[attr-defined]
 
     @property
     def applied(self) -> Applied:

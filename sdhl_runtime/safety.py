@@ -129,6 +129,10 @@ class SafetyParams:
     tau_max: float = 1.5  # s: the largest lag the layer accepts from an identification (a slower one: capped, said)
     lag_hysteresis: float = 0.05  # s: an identified lag counts only this far above the assumed one
     lag_persistence: int = 1  # consecutive excited estimates above assumed + hysteresis before the lag is raised
+    # Before any excited step has shown the actuator's lag (docs/safety.md, "Before the lag is seen"), a predecessor
+    # braking harder than a_min is met with this lag: the command is the smaller of the two certificates'. None:
+    # twice tau_a, at most tau_max (the hard grid's 0.8 s actuator behind a 0.4 s model).
+    unverified_lag: float | None = None
 
     def __post_init__(self) -> None:
         positive_number("safety.b_max", self.b_max)
@@ -143,6 +147,11 @@ class SafetyParams:
         if positive_number("safety.tau_max", self.tau_max) < self.tau_a:
             raise ConfigError("safety.tau_max", f"must be >= tau_a = {self.tau_a}, got {self.tau_max}")
         non_negative_number("safety.lag_hysteresis", self.lag_hysteresis)
+        if self.unverified_lag is None:
+            object.__setattr__(self, "unverified_lag", min(2.0 * self.tau_a, self.tau_max))
+        elif not self.tau_a <= positive_number("safety.unverified_lag", self.unverified_lag) <= self.tau_max:
+            raise ConfigError("safety.unverified_lag", f"must be in [tau_a, tau_max] = [{self.tau_a}, {self.tau_max}], "
+                                                       f"got {self.unverified_lag}")
         if isinstance(self.lag_persistence, bool) or not isinstance(self.lag_persistence, int) \
                 or self.lag_persistence < 1:
             raise ConfigError("safety.lag_persistence", f"must be an integer >= 1, got {self.lag_persistence!r}")
@@ -176,14 +185,17 @@ class LagTracker:
     ``lag_hysteresis``, to the smallest of those estimates plus the hysteresis, capped at ``tau_max``
     (``capped`` says it was). It is never lowered during a run: a plant that was slow once (a worn or cold
     actuator, a trailer) is assumed slow until the node restarts, and a lag that is not observed is not assumed.
+    ``verified`` is set by the first estimate of any value: until then the node meets a hard brake of the
+    predecessor with ``params.unverified_lag`` as well.
     """
 
-    __slots__ = ("params", "tau", "capped", "raises", "_above")
+    __slots__ = ("params", "tau", "capped", "verified", "raises", "_above")
 
     def __init__(self, params: SafetyParams) -> None:
         self.params = params
         self.tau = params.tau_a
         self.capped = False
+        self.verified = False
         self.raises = 0
         self._above: list[float] = []
 
@@ -193,6 +205,7 @@ class LagTracker:
         p = self.params
         if estimate is None or estimate != estimate:
             return self.tau
+        self.verified = True
         if estimate <= self.tau + p.lag_hysteresis:
             self._above.clear()
             return self.tau
@@ -450,7 +463,8 @@ class SafetyLayer:
     # -- the filter -------------------------------------------------------------------------------------------
 
     def filter(self, u_desired: float, gap: float, v: float, a: float, v_pred: float, a_pred: float = math.nan,
-               u_prev: float | None = None, age: float = 0.0, v_pred_age: float = 0.0) -> SafetyDecision:
+               u_prev: float | None = None, age: float = 0.0, v_pred_age: float = 0.0,
+               tau: float | None = None) -> SafetyDecision:
         """Certify ``u_desired`` or return the largest certified command (see the module docstring).
 
         ``gap``: radar gap to the predecessor (m, bumper to bumper); ``v``, ``a``: ego speed and acceleration;
@@ -458,7 +472,8 @@ class SafetyLayer:
         comfort regime and, if below ``-b_max``, raises the assumed worst case); ``u_prev``: an upper bound on the
         command the actuator holds from the sample instant until this one takes effect (the last command sent;
         None: ``a_max``); ``age``: how old the sample of gap, v, a is (s), added to the latency; ``v_pred_age``:
-        how much older ``v_pred`` is than that sample (the predecessor may have braked at ``b_max`` meanwhile).
+        how much older ``v_pred`` is than that sample (the predecessor may have braked at ``b_max`` meanwhile);
+        ``tau``: the actuator lag for this call only (None: the assumed one, :attr:`tau_a`), at least the model's.
 
         Never raises. An unusable gap (NaN, inf, < 0), speed (NaN, > ``SPEED_MAX``) or age gives ``a_emergency``
         with reason ``INVALID_INPUT``; a missing ``a`` or ``u_prev`` is replaced by ``a_max`` (conservative), a
@@ -524,7 +539,8 @@ class SafetyLayer:
             up = lo
         if up_nom < lo:
             up_nom = lo
-        tau, dt = self._tau, self._dt
+        dt = self._dt
+        tau = self._tau if tau is None or not tau > self._tau else min(float(tau), p.tau_max)
         dead = self._dead + age
         gap_ok = gap >= p.d0
         base = gap + vp * vp / (2.0 * b) - p.d0  # slack(u) = base - travel(u)

@@ -146,6 +146,29 @@ def test_a_lag_first_seen_in_the_emergency_still_stops_at_least_d0_behind(build_
         assert min(m["safety_assumed_lag"]) > 0.8
 
 
+def test_a_hard_brake_met_before_the_lag_is_seen_stops_behind_even_with_v2v_lost_at_its_onset(
+        build_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Seed 5 of the same cell loses the leader's frames as it starts to brake: the baseline answers the radar with
+    -0.5, -1, -1.5 m/s^2, which the model's 0.4 s certifies, and only its V2V-informed -2 -> -5 one period before
+    the lag is identified. Without the unverified-lag rule its follower 1 hit the stopped leader at 3.2 m/s; with
+    it, the radar's slope (-8 m/s^2) triggers -9 two periods earlier and the car stops >= d0 behind."""
+    from hil_sim.campaigns import evaluate as ev
+    from sdhl_runtime.safety import SafetyParams
+
+    config = SdhlConfig()
+    settings = ev.Settings(config=config, build_dir=str(build_dir.resolve()),
+                           solver_digests=ev.solver_digests(config, build_dir))
+    spec = ev.RunSpec(HardCell("hard", scenario="lag08_hv_stop_v17_a8", safety=True), "baseline", 5)
+    m = ev.execute_run(spec, settings)["metrics"]
+    assert m["collisions"] == [0, 0] and min(m["final_standstill_gap"]) >= 2.0, m["final_standstill_gap"]
+    assert m["safety_unverified_lag_steps"][0] > 0 and min(m["safety_assumed_lag"]) > 0.8
+    base = SafetyParams.from_config
+    monkeypatch.setattr(SafetyParams, "from_config", classmethod(
+        lambda cls, config=None, **kw: base(config, **{**kw, "unverified_lag": config.vehicle.tau_a})))
+    off = ev.execute_run(spec, settings)["metrics"]
+    assert off["safety_unverified_lag_steps"] == [0, 0] and off["collisions"][0] == 1
+
+
 def test_unknown_hard_cell_exits_2(tmp_path: Path, build_dir: Path) -> None:
     proc = run_cli("--grid", "hard", "--cells", "hard_nope_on", "--out", str(tmp_path / "x"), "--build-dir",
                    str(build_dir), "--no-progress")

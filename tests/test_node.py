@@ -30,6 +30,7 @@ from sdhl_runtime.fallback import Applied, JerkLimit
 from sdhl_runtime.node import NodeTiming
 from sdhl_runtime.runner import RealtimeRunner
 from sdhl_runtime.solver import Controller
+from sdhl_runtime.safety import SafetyParams
 
 from _seams import ManualClock, ScriptedController
 from _solvers import ensure
@@ -543,8 +544,10 @@ def closing_frames(enc: can_dbc.Encoder, v: float = 25.0, gap: float = 20.0, clo
 def test_safety_layer_brakes_below_the_comfort_bound_when_only_that_is_safe(build_dir, leader):
     """25 m/s, 20 m behind a car 3 m/s slower: -5 m/s^2 cannot be certified; the layer commands about -7.77, in
     SDHL and in ACC alike, rounded down to the bus's step, and counts it. Without it the command stays in
-    the comfort bounds (and is not safe)."""
+    the comfort bounds (and is not safe). The actuator's lag has been seen (the model's): an unseen one would meet
+    the leader's -8 m/s^2 with 0.8 s and -9 (test_a_hard_brake_before_the_lag_is_seen_...)."""
     on = ControllerNode(follower_index=1, build_dir=build_dir)
+    on.lag_tracker.verified = True
     off = ControllerNode(follower_index=1, build_dir=build_dir, safety=False)
     frames = closing_frames(can_dbc.Encoder(), leader=leader)
     feed(on, frames, 0)
@@ -653,6 +656,57 @@ def test_a_slower_actuator_once_identified_is_what_the_layer_assumes(build_dir):
     model = _lagged_plant_run(build_dir, 0.4)
     assert model.actuator_monitor.tau_estimate == pytest.approx(0.4, abs=0.03)
     assert model.safety.tau_a == 0.4 and model.lag_tracker.raises == 0
+
+
+def _brake_behind(node: ControllerNode, brake: float, v2v: bool = True, steps: int = 3) -> list[float]:
+    """Follower 2 in the steady platoon; then its predecessor brakes at ``brake`` (its broadcast acceleration, or only
+    what the radar sees when ``v2v`` is False). The ego's acceleration reads 0 throughout (no lag evidence).
+    Returns the commands of the braking steps."""
+    p = Platoon(2)
+    e = p.enc
+    for n in range(20):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    vp, gap, sent = p.v, 15.0, []
+    for n in range(20, 20 + steps):
+        vp_next = vp + 0.1 * brake
+        gap += 0.1 * (0.5 * (vp + vp_next) - p.v)
+        vp = vp_next
+        frames = p.leader() + [e.encode(EgoSensors(2, p.v, 0.0, round(gap, 2))),
+                               e.encode(EgoRangeRate(2, round(vp - p.v, 2))), e.encode(VehiclePosition(2, 961.0))]
+        if v2v:
+            frames += [e.encode(VehicleState(1, round(vp, 2), brake)),
+                       e.encode(VehiclePosition(1, 980.5 + gap - 15.0)), e.encode(VehiclePlan(1, (brake, brake)))]
+        feed(node, frames, n * PERIOD)
+        sent.append(outputs(node.tick(n * PERIOD))[AccelCommand].accel)
+    return sent
+
+
+def test_a_hard_brake_before_the_lag_is_seen_is_met_with_the_unverified_lag(build_dir):
+    """Before any step has shown the actuator's lag, a predecessor braking beyond the comfort bound is met as if
+    the actuator lagged 0.8 s: at 17 m/s and 15 m that is not certified at all, so the layer brakes at once, where
+    the model's 0.4 s certifies the controller's -5 (the baseline's unseen-lag contact of the hard grid)."""
+    fresh = ControllerNode(follower_index=2, build_dir=build_dir)
+    seen = ControllerNode(follower_index=2, build_dir=build_dir)
+    seen.lag_tracker.verified = True  # an earlier excited step confirmed the model's lag
+    a_e = fresh.safety.params.a_emergency
+    cmd_fresh, cmd_seen = _brake_behind(fresh, -8.0), _brake_behind(seen, -8.0)
+    assert cmd_seen == [-5.0, -5.0, -5.0] and seen.stats.safety_unverified_lag == 0
+    assert cmd_fresh[0] < -8.0 and cmd_fresh[1:] == [a_e, a_e]
+    assert fresh.stats.safety_unverified_lag == 3 and fresh.safety.tau_a == 0.4  # nothing was identified
+    # a brake within the comfort bound is not an emergency: the model's lag, whatever is known of the actuator
+    mild = ControllerNode(follower_index=2, build_dir=build_dir)
+    assert min(_brake_behind(mild, -4.0)) >= -5.0 and mild.stats.safety_unverified_lag == 0
+    # without V2V, the radar's two-period slope of the predecessor's speed says it: from the second braking step
+    blind, blind_seen = (ControllerNode(follower_index=2, build_dir=build_dir) for _ in range(2))
+    blind_seen.lag_tracker.verified = True
+    cmd_blind, cmd_blind_seen = _brake_behind(blind, -8.0, v2v=False), _brake_behind(blind_seen, -8.0, v2v=False)
+    assert cmd_blind[0] == cmd_blind_seen[0] and cmd_blind[1:] == [a_e, a_e] and min(cmd_blind_seen) >= -5.0
+    assert blind.stats.safety_unverified_lag == 2
+    # the rule switched off (unverified_lag = tau_a): the model's lag only
+    off = ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
+        SdhlConfig(), dt=0.1, sensor_step=0.01, unverified_lag=0.4))
+    assert _brake_behind(off, -8.0) == cmd_seen and off.stats.safety_unverified_lag == 0
 
 
 def test_steady_following_identifies_nothing_and_keeps_the_model_lag(build_dir):

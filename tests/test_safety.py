@@ -670,9 +670,48 @@ def test_assumed_lag_certificate_holds_on_the_slow_plant_and_the_model_lag_does_
     assert 0.2 < dec["certified"].mean() < 0.95
     for name, mg in worst_gaps(states, dec, plant.latency, plant=plant).items():
         assert np.nanmin(mg) >= plant.d0 - TOL, name
+    # the node's unverified-lag rule asks for the slower lag per call: the same decisions, so the same guarantee
+    per_call = decide(_PerCallLag(SafetyLayer(SafetyParams()), 0.8), states, plant=plant)
+    assert np.array_equal(per_call["u"], dec["u"]) and np.array_equal(per_call["certified"], dec["certified"])
     dec = decide(SafetyLayer(SafetyParams()), states, plant=plant)
     mg = worst_gaps(states, dec, plant.latency, names={"b_max at once"}, plant=plant)["b_max at once"]
     assert np.nanmin(mg) < plant.d0 - 0.1
+    # a per-call lag below the assumed one (or not a number) is the assumed one: the model's lag stays the floor
+    for tau in (0.1, float("nan")):
+        assert np.array_equal(decide(_PerCallLag(SafetyLayer(SafetyParams()), tau), states, plant=plant)["u"],
+                              dec["u"])
+
+
+class _PerCallLag:
+    """A layer whose every ``filter`` call passes ``tau`` (what the node does under its unverified-lag rule)."""
+
+    def __init__(self, layer: SafetyLayer, tau: float) -> None:
+        self.layer, self.tau = layer, tau
+
+    def filter(self, *args, **kwargs):
+        return self.layer.filter(*args, tau=self.tau, **kwargs)
+
+
+def test_the_unverified_lag_is_twice_the_model_s_within_tau_max_and_is_validated():
+    assert SafetyParams().unverified_lag == pytest.approx(0.8)
+    assert SafetyParams(tau_a=0.5).unverified_lag == pytest.approx(1.0)
+    assert SafetyParams(tau_a=1.0).unverified_lag == SafetyParams().tau_max  # capped
+    assert SafetyParams(unverified_lag=0.4).unverified_lag == 0.4  # = tau_a: the rule is off
+    for bad in (0.3, 2.0, float("nan"), -1.0):
+        with pytest.raises(ConfigError, match="safety.unverified_lag"):
+            SafetyParams(unverified_lag=bad)
+
+
+def test_lag_tracker_is_verified_by_the_first_estimate_of_any_value():
+    from sdhl_runtime.safety import LagTracker
+
+    tr = LagTracker(SafetyParams())
+    assert not tr.verified
+    tr.update(None)
+    tr.update(float("nan"))
+    assert not tr.verified  # no excitation: nothing is known of the actuator
+    assert tr.update(0.41) == 0.4 and tr.verified  # the model's lag confirmed: it stays the assumed one
+    assert tr.raises == 0
 
 
 @pytest.mark.parametrize("field,value", [("tau_max", 0.3), ("lag_hysteresis", -0.1), ("lag_persistence", 0),

@@ -326,6 +326,8 @@ class HardCell(Cell):
         # the largest actuator lag each node's layer assumed (the model's unless the monitor identified a slower one)
         metrics["safety_assumed_lag"] = [None if n.safety is None else float(n.stats.safety_assumed_lag)
                                          for n in sil.nodes]
+        # the steps whose command the unverified lag lowered (a hard brake before the actuator's lag was seen)
+        metrics["safety_unverified_lag_steps"] = [n.stats.safety_unverified_lag for n in sil.nodes]
 
 
 def _min_standstill_gap(traj: Any) -> list[float | None]:
