@@ -170,9 +170,31 @@ def test_tiny_human_grid_writes_the_json_contract(tiny: Path) -> None:
     assert doc["checks"]["sdhl"]["prediction"]["scored_steps"] == sum(
         r["metrics"]["prediction"]["scored_steps"] for r in runs if r["controller"] == "sdhl")
     assert doc["checks"]["sdhl"]["leader_contacts"] == 0
+    for ctrl in ("sdhl", "baseline"):  # the safety layer's counts are the runs' own, summed
+        own = [r["metrics"] for r in runs if r["controller"] == ctrl]
+        chk = doc["checks"][ctrl]
+        assert chk["safety_interventions"] == sum(sum(m["safety_interventions"]) for m in own)
+        assert chk["safety_emergency_steps"] == sum(sum(m["safety_emergency_steps"]) for m in own)
+        assert chk["runs_with_safety_interventions"] == sum(1 for m in own if sum(m["safety_interventions"]))
+        assert chk["follower_steps"] == sum(m["steps"] * 2 for m in own) > 0
     report = (tiny / "report.md").read_text()
     assert "## Human grid: safety and prediction" in report and "inside central 90 %" in report
+    assert "| safety-layer interventions (follower-steps, share; windows with any; below a_min) |" in report
     assert (tiny / "fig_human_paired.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_report_counts_the_safety_layer_s_interventions_per_controller() -> None:
+    """The human grid's check table: changed commands, their share of follower-steps, windows with any, and those
+    below a_min; a record from before the counts existed shows a dash, not a zero."""
+    from hil_sim.reports.report import _human_lines
+
+    base = {"runs": 153, "runs_with_collision": 0}
+    doc = {"checks": {
+        "sdhl": {**base, "safety_interventions": 20423, "follower_steps": 948600, "runs_with_safety_interventions": 6,
+                 "safety_emergency_steps": 0},
+        "baseline": dict(base)}}
+    row = next(line for line in _human_lines(doc) if line.startswith("| safety-layer interventions"))
+    assert row.endswith("| 20423 (2.2 %; 6 of 153; 0) | – |")
 
 
 def test_tiny_human_grid_resumes(tiny: Path, build_dir: Path) -> None:

@@ -979,6 +979,13 @@ def checks(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> dict
             "runs_with_solver_failures": sum(1 for _, r in runs if sum(r["metrics"].get("solver_failures") or [])),
             "runs_min_ttc_below_4s": sum(1 for _, r in runs
                                          if any(t is not None and t < 4.0 for t in r["metrics"].get("min_ttc") or [])),
+            # the safety layer's changed commands (follower-steps) against every follower-step, and those below a_min
+            "safety_interventions": sum(sum(r["metrics"].get("safety_interventions") or []) for _, r in runs),
+            "runs_with_safety_interventions": sum(1 for _, r in runs
+                                                  if sum(r["metrics"].get("safety_interventions") or [])),
+            "safety_emergency_steps": sum(sum(r["metrics"].get("safety_emergency_steps") or []) for _, r in runs),
+            "follower_steps": sum(int(r["metrics"].get("steps") or 0) * int(r["metrics"].get("n_followers") or 0)
+                                  for _, r in runs),
             # contacts of the leader with the background HV: a replayed record that itself touches
             "leader_contacts": sum(1 for _, r in runs for c in r["metrics"].get("collisions_detail", [])
                                    if c["rear"] == 1),

@@ -626,6 +626,16 @@ def _check_table(L: list[str], chk: dict[str, Any]) -> Callable[[str, Callable[[
     return row
 
 
+def _interventions(c: dict[str, Any]) -> str:
+    """The safety layer's changed commands of a controller's checks: count, share of follower-steps, windows with
+    any, and how many went below the comfort bound ('–' for records from before the count existed)."""
+    n, total = c.get("safety_interventions"), c.get("follower_steps")
+    if n is None or not total:
+        return "–"
+    return (f"{n} ({_fmt(100.0 * n / total, 2)} %; {c.get('runs_with_safety_interventions', '–')} of {c['runs']}; "
+            f"{c.get('safety_emergency_steps', '–')})")
+
+
 def _human_lines(doc: dict[str, Any]) -> list[str]:
     """The human grid's own section: safety counts and the leader model's online prediction quality."""
     chk = doc["checks"]
@@ -639,6 +649,7 @@ def _human_lines(doc: dict[str, Any]) -> list[str]:
     row("lowest minimum gap (m)", lambda c: f"{_fmt(c['min_gap_min'])} ({c['min_gap_min_at']['cell']})"
         if c.get("min_gap_min_at") else "–")
     row("contacts of the replayed leader with its recorded front car", lambda c: f"{c.get('leader_contacts', '–')}")
+    row("safety-layer interventions (follower-steps, share; windows with any; below a_min)", _interventions)
     L.append("")
     L += ["Leader prediction 1 s ahead, as follower 1's tree represents it after each step (mixture of the tree's "
           "nodes, residual mass of shallow nodes extrapolated at held acceleration, the HV moving as forecast "
