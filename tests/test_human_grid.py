@@ -177,6 +177,8 @@ def test_tiny_human_grid_writes_the_json_contract(tiny: Path) -> None:
         assert chk["safety_emergency_steps"] == sum(sum(m["safety_emergency_steps"]) for m in own)
         assert chk["runs_with_safety_interventions"] == sum(1 for m in own if sum(m["safety_interventions"]))
         assert chk["follower_steps"] == sum(m["steps"] * 2 for m in own) > 0
+        assert chk["safety_by_source"] == {"ngsim_i80_precise_pairs": {
+            "safety_interventions": chk["safety_interventions"], "follower_steps": chk["follower_steps"]}}
     report = (tiny / "report.md").read_text()
     assert "## Human grid: safety and prediction" in report and "inside central 90 %" in report
     assert "| safety-layer interventions (follower-steps, share; windows with any; below a_min) |" in report
@@ -191,10 +193,15 @@ def test_the_report_counts_the_safety_layer_s_interventions_per_controller() -> 
     base = {"runs": 153, "runs_with_collision": 0}
     doc = {"checks": {
         "sdhl": {**base, "safety_interventions": 20423, "follower_steps": 948600, "runs_with_safety_interventions": 6,
-                 "safety_emergency_steps": 0},
+                 "safety_emergency_steps": 0, "safety_by_source": {
+                     "astazero": {"safety_interventions": 20423, "follower_steps": 175806},
+                     "ngsim": {"safety_interventions": 0, "follower_steps": 772794}}},
         "baseline": dict(base)}}
-    row = next(line for line in _human_lines(doc) if line.startswith("| safety-layer interventions"))
+    lines = _human_lines(doc)
+    row = next(line for line in lines if line.startswith("| safety-layer interventions"))
     assert row.endswith("| 20423 (2.2 %; 6 of 153; 0) | – |")
+    row = next(line for line in lines if line.startswith("| their share of the follower-steps per data set"))
+    assert row.endswith("| astazero 12 %; ngsim 0 % | – |")
 
 
 def test_tiny_human_grid_resumes(tiny: Path, build_dir: Path) -> None:

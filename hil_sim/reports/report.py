@@ -636,6 +636,13 @@ def _interventions(c: dict[str, Any]) -> str:
             f"{c.get('safety_emergency_steps', '–')})")
 
 
+def _interventions_by_source(c: dict[str, Any]) -> str:
+    """The layer's share of each data set's follower-steps ('–' without a per-source count)."""
+    parts = [f"{src} {_fmt(100.0 * e['safety_interventions'] / e['follower_steps'], 2)} %"
+             for src, e in (c.get("safety_by_source") or {}).items() if e.get("follower_steps")]
+    return "; ".join(parts) or "–"
+
+
 def _human_lines(doc: dict[str, Any]) -> list[str]:
     """The human grid's own section: safety counts and the leader model's online prediction quality."""
     chk = doc["checks"]
@@ -650,6 +657,7 @@ def _human_lines(doc: dict[str, Any]) -> list[str]:
         if c.get("min_gap_min_at") else "–")
     row("contacts of the replayed leader with its recorded front car", lambda c: f"{c.get('leader_contacts', '–')}")
     row("safety-layer interventions (follower-steps, share; windows with any; below a_min)", _interventions)
+    row("their share of the follower-steps per data set", _interventions_by_source)
     L.append("")
     L += ["Leader prediction 1 s ahead, as follower 1's tree represents it after each step (mixture of the tree's "
           "nodes, residual mass of shallow nodes extrapolated at held acceleration, the HV moving as forecast "
