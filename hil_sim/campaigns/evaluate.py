@@ -937,14 +937,9 @@ def verdict(entry: dict[str, Any]) -> dict[str, Any]:
     return {"direction": direction, "magnitude": magnitude}
 
 
-def _layer_steps(m: dict[str, Any]) -> int:
-    """The follower-steps of a run whose command the safety layer changed."""
-    return int(sum(m.get("safety_interventions") or []))
-
-
-def _follower_steps(m: dict[str, Any]) -> int:
-    """Every follower-step of a run (steps times followers)."""
-    return int(m.get("steps") or 0) * int(m.get("n_followers") or 0)
+def _layer_counts(m: dict[str, Any]) -> tuple[int, int]:
+    """A run's follower-steps whose command the safety layer changed, and all its follower-steps."""
+    return int(sum(m.get("safety_interventions") or [])), int(m.get("steps") or 0) * int(m.get("n_followers") or 0)
 
 
 def checks(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -965,6 +960,7 @@ def checks(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> dict
         worst_gap = min(gaps, key=lambda x: x[0]) if gaps else None
         worst_ot = max(ot, key=lambda x: x[0]) if ot else None
         modes = sum(len(r["metrics"].get("mode_changes", [])) for _, r in runs)
+        layer = [(s.cell.source, *_layer_counts(r["metrics"])) for s, r in runs]  # (data set, changed, all steps)
         out[ctrl] = {
             "runs": len(runs),
             "runs_with_collision": len({(c["cell"], c["seed"]) for c in collisions}),
@@ -990,20 +986,20 @@ def checks(specs: Sequence[RunSpec], records: dict[str, dict[str, Any]]) -> dict
             "runs_min_ttc_below_4s": sum(1 for _, r in runs
                                          if any(t is not None and t < 4.0 for t in r["metrics"].get("min_ttc") or [])),
             # the safety layer's changed commands (follower-steps) against every follower-step, and those below a_min
-            "safety_interventions": sum(_layer_steps(r["metrics"]) for _, r in runs),
-            "runs_with_safety_interventions": sum(1 for _, r in runs if _layer_steps(r["metrics"])),
+            "safety_interventions": sum(n for _, n, _ in layer),
+            "runs_with_safety_interventions": sum(1 for _, n, _ in layer if n),
             "safety_emergency_steps": sum(sum(r["metrics"].get("safety_emergency_steps") or []) for _, r in runs),
-            "follower_steps": sum(_follower_steps(r["metrics"]) for _, r in runs),
+            "follower_steps": sum(total for _, _, total in layer),
             # contacts of the leader with the background HV: a replayed record that itself touches
             "leader_contacts": sum(1 for _, r in runs for c in r["metrics"].get("collisions_detail", [])
                                    if c["rear"] == 1),
         }
         by_source: dict[str, dict[str, int]] = {}  # replayed records: the layer's share per data set (CSV stem)
-        for s, r in runs:
-            if s.cell.source:
-                entry = by_source.setdefault(s.cell.source, {"safety_interventions": 0, "follower_steps": 0})
-                entry["safety_interventions"] += _layer_steps(r["metrics"])
-                entry["follower_steps"] += _follower_steps(r["metrics"])
+        for source, n, total in layer:
+            if source:
+                entry = by_source.setdefault(source, {"safety_interventions": 0, "follower_steps": 0})
+                entry["safety_interventions"] += n
+                entry["follower_steps"] += total
         if by_source:
             out[ctrl]["safety_by_source"] = dict(sorted(by_source.items()))
         preds = [r["metrics"]["prediction"] for _, r in runs if r["metrics"].get("prediction")]

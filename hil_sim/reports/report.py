@@ -626,19 +626,23 @@ def _check_table(L: list[str], chk: dict[str, Any]) -> Callable[[str, Callable[[
     return row
 
 
+def _share(part: int, whole: int) -> str:
+    return f"{_fmt(100.0 * part / whole, 2)} %"
+
+
 def _interventions(c: dict[str, Any]) -> str:
     """The safety layer's changed commands of a controller's checks: count, share of follower-steps, windows with
     any, and how many went below the comfort bound ('–' for records from before the count existed)."""
     n, total = c.get("safety_interventions"), c.get("follower_steps")
     if n is None or not total:
         return "–"
-    return (f"{n} ({_fmt(100.0 * n / total, 2)} %; {c.get('runs_with_safety_interventions', '–')} of {c['runs']}; "
+    return (f"{n} ({_share(n, total)}; {c.get('runs_with_safety_interventions', '–')} of {c['runs']}; "
             f"{c.get('safety_emergency_steps', '–')})")
 
 
 def _interventions_by_source(c: dict[str, Any]) -> str:
     """The layer's share of each data set's follower-steps ('–' without a per-source count)."""
-    parts = [f"{src} {_fmt(100.0 * e['safety_interventions'] / e['follower_steps'], 2)} %"
+    parts = [f"{src} {_share(e['safety_interventions'], e['follower_steps'])}"
              for src, e in (c.get("safety_by_source") or {}).items() if e.get("follower_steps")]
     return "; ".join(parts) or "–"
 
