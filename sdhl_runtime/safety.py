@@ -79,6 +79,7 @@ class Reason(str, Enum):
     BOUNDS = "bounds"  # the candidate was outside [a_min, a_max] or not a number, and was clipped/replaced
     OPENING = "opening"  # the comfort barrier capped it (gap opening, within the comfort bounds)
     EMERGENCY = "emergency"  # the largest certified command is below the comfort one (may be < a_min)
+    MATCH = "match"  # the predecessor brakes harder than a_min while the follower closes: braking matched
     UNSAFE = "unsafe"  # no command can be certified (state already unsafe): a_emergency, best effort
     INVALID_INPUT = "invalid_input"  # gap / speed / age not usable: a_emergency (see ``bad_input``)
 
@@ -133,6 +134,10 @@ class SafetyParams:
     # braking harder than a_min is met with this lag: the command is the smaller of the two certificates'. None:
     # twice tau_a, at most tau_max (the hard grid's 0.8 s actuator behind a 0.4 s model).
     unverified_lag: float | None = None
+    # A predecessor braking harder than a_min (beyond what normal control can follow) while the follower is not
+    # slower than it is matched: the command is at most its deceleration (down to a_emergency), so the gap the
+    # follower has is kept instead of spent down to d0 (docs/safety.md, "Braking with the predecessor").
+    match: bool = True
 
     def __post_init__(self) -> None:
         positive_number("safety.b_max", self.b_max)
@@ -147,6 +152,8 @@ class SafetyParams:
         if positive_number("safety.tau_max", self.tau_max) < self.tau_a:
             raise ConfigError("safety.tau_max", f"must be >= tau_a = {self.tau_a}, got {self.tau_max}")
         non_negative_number("safety.lag_hysteresis", self.lag_hysteresis)
+        if not isinstance(self.match, bool):
+            raise ConfigError("safety.match", f"must be true or false, got {self.match!r}")
         if self.unverified_lag is None:
             object.__setattr__(self, "unverified_lag", min(2.0 * self.tau_a, self.tau_max))
         elif not self.tau_a <= positive_number("safety.unverified_lag", self.unverified_lag) <= self.tau_max:
@@ -464,7 +471,7 @@ class SafetyLayer:
 
     def filter(self, u_desired: float, gap: float, v: float, a: float, v_pred: float, a_pred: float = math.nan,
                u_prev: float | None = None, age: float = 0.0, v_pred_age: float = 0.0,
-               tau: float | None = None) -> SafetyDecision:
+               tau: float | None = None, braking: float | None = None) -> SafetyDecision:
         """Certify ``u_desired`` or return the largest certified command (see the module docstring).
 
         ``gap``: radar gap to the predecessor (m, bumper to bumper); ``v``, ``a``: ego speed and acceleration;
@@ -473,7 +480,10 @@ class SafetyLayer:
         command the actuator holds from the sample instant until this one takes effect (the last command sent;
         None: ``a_max``); ``age``: how old the sample of gap, v, a is (s), added to the latency; ``v_pred_age``:
         how much older ``v_pred`` is than that sample (the predecessor may have braked at ``b_max`` meanwhile);
-        ``tau``: the actuator lag for this call only (None: the assumed one, :attr:`tau_a`), at least the model's.
+        ``tau``: the actuator lag for this call only (None: the assumed one, :attr:`tau_a`), at least the model's;
+        ``braking``: the predecessor's measured acceleration for the match rule (``params.match``; None: ``a_pred``,
+        NaN: unknown): below ``a_min``, while the follower is not slower than the predecessor, the command is at
+        most ``max(braking, a_emergency)`` (reason ``MATCH``; certified, since a smaller command is).
 
         Never raises. An unusable gap (NaN, inf, < 0), speed (NaN, > ``SPEED_MAX``) or age gives ``a_emergency``
         with reason ``INVALID_INPUT``; a missing ``a`` or ``u_prev`` is replaced by ``a_max`` (conservative), a
@@ -623,6 +633,12 @@ class SafetyLayer:
             else:
                 u, s_u = _largest(lambda w: slack(w) - cushion, a_e, s_e - cushion, u, s_u - cushion, p.u_tol, 1e-4)
                 s_u += cushion
+        if p.match:
+            m = _num(a_pred if braking is None else braking)
+            if m < a_min and v > 0.0 and v >= vp:
+                m = m if m > a_e else a_e
+                if m < u:
+                    u, reason, s_u = m, Reason.MATCH, slack(m)
         return SafetyDecision(u, u != u_des, reason, True, min(s_u, gap - p.d0), h, u_des, bad)
 
 

@@ -35,6 +35,8 @@ from sdhl_runtime.safety import Reason, SafetyLayer, SafetyParams, main, report
 ROOT = Path(__file__).resolve().parents[1]
 P = SafetyParams.from_config()
 LAYER = SafetyLayer(P)
+# the certificate alone, without the match rule: it rides the certified bound (the tests of the bound use it)
+BOUND = SafetyLayer(SafetyParams.from_config(match=False))
 TOL = 1e-4  # m: the guarantee is checked to the brute-force simulation's accuracy (its own error is < 1e-5 m)
 PROPERTY = settings(deadline=None, print_blob=True, suppress_health_check=[HealthCheck.too_slow])
 
@@ -471,8 +473,8 @@ def test_unsafe_state_gets_the_emergency_capacity_and_says_so():
 def test_reported_predecessor_braking_beyond_b_max_is_taken_as_the_worst_case():
     """V2V says the predecessor brakes at 12 m/s^2 (beyond b_max): the layer takes 12 as the worst case."""
     args = (22.0, 25.0, 0.0, 25.0)
-    within = LAYER.filter(0.0, *args, a_pred=-9.0, u_prev=0.0)
-    beyond = LAYER.filter(0.0, *args, a_pred=-12.0, u_prev=0.0)
+    within = BOUND.filter(0.0, *args, a_pred=-9.0, u_prev=0.0)
+    beyond = BOUND.filter(0.0, *args, a_pred=-12.0, u_prev=0.0)
     assert within.u == 0.0 and beyond.certified and beyond.u < within.u
     mg = simulate_min_gap(np.array([22.0, 22.0]), 25.0, 0.0, 25.0, 0.0, np.array([within.u, beyond.u]), P.latency,
                           P.a_emergency, [[0.0], [0.0]], [[-12.0], [-12.0]])
@@ -756,7 +758,7 @@ def test_quantised_readings_keep_every_step_certified_and_the_standstill_above_d
     it: no `unsafe` step, no emergency step once both cars stand, and the true standstill gap reads >= d0. A layer
     that aims only 1e-6 m above d0 ends 1-4 mm above it, where the reading, 5 mm shorter, is below d0: every
     standstill step was `unsafe` (the count issue 13's standstill showed), and some steps on the way too."""
-    layer = SafetyLayer(SafetyParams.from_config(sensor_step=0.01))
+    layer = SafetyLayer(SafetyParams.from_config(sensor_step=0.01, match=False))
     rows = _quantised_loop(layer, v0, gap0, b)
     assert not any(r[5] is Reason.UNSAFE for r in rows)
     assert min(r[1] for r in rows) >= P.d0 - TOL
@@ -765,9 +767,63 @@ def test_quantised_readings_keep_every_step_certified_and_the_standstill_above_d
     assert len(stand) >= 10 and all(r[6] and r[5] not in (Reason.EMERGENCY, Reason.UNSAFE) for r in stand)
     assert round(stand[-1][1], 2) - 0.005 >= P.d0  # the node's reading of the true standstill gap
     assert stand[-1][1] <= P.d0 + 0.05  # and the cushion is centimetres, not a comfort margin
-    old = _quantised_loop(LAYER, v0, gap0, b)
+    old = _quantised_loop(BOUND, v0, gap0, b)
     assert min(r[1] for r in old) >= P.d0 - TOL  # the guarantee held, but the count said otherwise
     assert sum(r[5] is Reason.UNSAFE and r[2] == 0.0 for r in old) >= 10
+
+
+def test_the_match_rule_brakes_with_a_predecessor_beyond_the_comfort_bound_while_the_follower_closes():
+    """A predecessor braking harder than a_min, a follower not slower than it: the command is at most the
+    predecessor's deceleration (at most the capacity), certified, with more slack than the certificate's own choice.
+    Anything else is the certificate's decision unchanged."""
+    args = (20.0, 25.0, 0.0, 25.0)  # gap, v, a, v_pred: the certificate alone accepts the controller's -5
+    alone = BOUND.filter(P.a_min, *args, a_pred=-8.0, u_prev=0.0)
+    d = LAYER.filter(P.a_min, *args, a_pred=-8.0, u_prev=0.0)
+    assert alone.u == P.a_min and not alone.intervened
+    assert (d.u, d.reason, d.certified, d.intervened) == (-8.0, Reason.MATCH, True, True) and d.slack > alone.slack
+    assert LAYER.filter(P.a_min, *args, a_pred=-12.0, u_prev=0.0).u == P.a_emergency  # at most the capacity
+    # the radar's estimate stands in for a missing V2V acceleration; an explicit unknown is unknown
+    assert LAYER.filter(P.a_min, *args, a_pred=math.nan, u_prev=0.0, braking=-8.0).u == -8.0
+    assert LAYER.filter(P.a_min, *args, a_pred=-8.0, u_prev=0.0, braking=math.nan) == alone
+    same = [((20.0, 25.0, 0.0, 26.0), -8.0),  # the follower is slower: the gap opens already
+            ((20.0, 25.0, 0.0, 25.0), P.a_min),  # a brake normal control can follow
+            ((20.0, 0.0, 0.0, 0.0), -8.0)]  # at rest
+    for state, ap in same:
+        assert LAYER.filter(0.0, *state, a_pred=ap, u_prev=0.0) == BOUND.filter(0.0, *state, a_pred=ap, u_prev=0.0)
+    # where the certificate brakes harder than the predecessor, it keeps its command
+    tight = (9.0, 25.0, 0.0, 25.0)
+    assert LAYER.filter(P.a_min, *tight, a_pred=-6.0, u_prev=0.0) == BOUND.filter(P.a_min, *tight, a_pred=-6.0,
+                                                                                   u_prev=0.0)
+    assert BOUND.filter(P.a_min, *tight, a_pred=-6.0, u_prev=0.0).u < -6.0
+    with pytest.raises(ConfigError, match="safety.match"):
+        SafetyParams(match=1)
+
+
+@pytest.mark.parametrize("v0, gap0, b", [(30.0, 17.9, 9.0), (17.0, 15.0, 9.0), (25.0, 15.0, 8.0), (10.0, 8.0, 9.0)])
+def test_matching_the_predecessor_s_brake_keeps_the_gap_the_certificate_spends(v0, gap0, b):
+    """The quantised loop with the match rule on: every step certified, never `unsafe`, and the standstill gap is
+    the certificate's (d0 and centimetres) plus what matching kept: at least 1 m more in every case."""
+    rows = _quantised_loop(SafetyLayer(SafetyParams.from_config(sensor_step=0.01)), v0, gap0, b)
+    bound = _quantised_loop(SafetyLayer(SafetyParams.from_config(sensor_step=0.01, match=False)), v0, gap0, b)
+    assert all(r[6] for r in rows) and not any(r[5] is Reason.UNSAFE for r in rows)
+    assert any(r[5] is Reason.MATCH for r in rows)
+    assert min(r[1] for r in rows) >= P.d0 - TOL
+    assert rows[-1][1] >= bound[-1][1] + 1.0 and rows[-1][2] == 0.0
+
+
+@PROPERTY
+@given(gap=st.floats(0.0, 80.0), v=st.floats(0.0, 40.0), a=st.floats(-9.0, 3.0), v_pred=st.floats(0.0, 40.0),
+       a_pred=st.floats(-12.0, 3.0), u_des=st.floats(-5.0, 3.0), u_prev=st.floats(-9.0, 3.0))
+def test_property_the_match_rule_only_ever_brakes_harder_and_loses_no_certificate(gap, v, a, v_pred, a_pred, u_des,
+                                                                                  u_prev):
+    """Whatever the state, the match rule's command is at most the certificate's, and certified where that is: the
+    guarantee tests of the certificate cover it (a smaller command travels less)."""
+    d = LAYER.filter(u_des, gap, v, a, v_pred, a_pred, u_prev)
+    alone = BOUND.filter(u_des, gap, v, a, v_pred, a_pred, u_prev)
+    assert P.a_emergency <= d.u <= alone.u
+    assert d.certified >= alone.certified and (not d.certified or d.slack >= alone.slack - 1e-9)
+    if d.reason is not Reason.MATCH:
+        assert d == alone
 
 
 @st.composite
