@@ -552,16 +552,18 @@ class ControllerNode:
         h = _SENSOR_HALF_STEP
         inputs = (max(ego.radar_gap - h, 0.0), ego.speed + h, ego.accel + h,
                   max(ego.speed + rr.radar_range_rate - 2.0 * h, 0.0), a_pred)
-        d = layer.filter(command, *inputs, u_prev=u_prev, age=age, v_pred_age=v_pred_age)
+        # the predecessor's braking: its V2V acceleration when fresh, else the radar's two-period slope
+        braking = a_pred if math.isfinite(a_pred) else self.pred_slope.value
+        braking = math.nan if braking is None else braking
+        d = layer.filter(command, *inputs, u_prev=u_prev, age=age, v_pred_age=v_pred_age, braking=braking)
         # Before any excited step has shown the actuator's lag, a predecessor braking harder than the comfort bound
         # (by V2V, or by the radar when V2V is missing) is met as if the actuator were as slow as unverified_lag:
         # the smaller command of the two certificates (docs/safety.md, "Before the lag is seen")
         tracker = self.lag_tracker
         if tracker is not None and not tracker.verified and layer.params.unverified_lag > layer.tau_a:
-            braking = a_pred if math.isfinite(a_pred) else self.pred_slope.value
-            if braking is not None and braking < layer.params.a_min:
+            if braking < layer.params.a_min:
                 slow = layer.filter(command, *inputs, u_prev=u_prev, age=age, v_pred_age=v_pred_age,
-                                    tau=layer.params.unverified_lag)
+                                    tau=layer.params.unverified_lag, braking=braking)
                 if slow.u < d.u:
                     d = slow
                     st.safety_unverified_lag += 1

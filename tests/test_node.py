@@ -686,8 +686,11 @@ def test_a_hard_brake_before_the_lag_is_seen_is_met_with_the_unverified_lag(buil
     """Before any step has shown the actuator's lag, a predecessor braking beyond the comfort bound is met as if
     the actuator lagged 0.8 s: at 17 m/s and 15 m that is not certified at all, so the layer brakes at once, where
     the model's 0.4 s certifies the controller's -5 (the baseline's unseen-lag contact of the hard grid)."""
-    fresh = ControllerNode(follower_index=2, build_dir=build_dir)
-    seen = ControllerNode(follower_index=2, build_dir=build_dir)
+    def node(**kw: float) -> ControllerNode:  # the match rule off: the certificates alone
+        return ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
+            SdhlConfig(), dt=0.1, sensor_step=0.01, match=False, **kw))
+
+    fresh, seen = node(), node()
     seen.lag_tracker.verified = True  # an earlier excited step confirmed the model's lag
     a_e = fresh.safety.params.a_emergency
     cmd_fresh, cmd_seen = _brake_behind(fresh, -8.0), _brake_behind(seen, -8.0)
@@ -695,18 +698,42 @@ def test_a_hard_brake_before_the_lag_is_seen_is_met_with_the_unverified_lag(buil
     assert cmd_fresh[0] < -8.0 and cmd_fresh[1:] == [a_e, a_e]
     assert fresh.stats.safety_unverified_lag == 3 and fresh.safety.tau_a == 0.4  # nothing was identified
     # a brake within the comfort bound is not an emergency: the model's lag, whatever is known of the actuator
-    mild = ControllerNode(follower_index=2, build_dir=build_dir)
+    mild = node()
     assert min(_brake_behind(mild, -4.0)) >= -5.0 and mild.stats.safety_unverified_lag == 0
     # without V2V, the radar's two-period slope of the predecessor's speed says it: from the second braking step
-    blind, blind_seen = (ControllerNode(follower_index=2, build_dir=build_dir) for _ in range(2))
+    blind, blind_seen = node(), node()
     blind_seen.lag_tracker.verified = True
     cmd_blind, cmd_blind_seen = _brake_behind(blind, -8.0, v2v=False), _brake_behind(blind_seen, -8.0, v2v=False)
     assert cmd_blind[0] == cmd_blind_seen[0] and cmd_blind[1:] == [a_e, a_e] and min(cmd_blind_seen) >= -5.0
     assert blind.stats.safety_unverified_lag == 2
     # the rule switched off (unverified_lag = tau_a): the model's lag only
-    off = ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
-        SdhlConfig(), dt=0.1, sensor_step=0.01, unverified_lag=0.4))
+    off = node(unverified_lag=0.4)
     assert _brake_behind(off, -8.0) == cmd_seen and off.stats.safety_unverified_lag == 0
+
+
+def test_a_predecessor_braking_beyond_the_comfort_bound_is_matched_while_the_follower_closes(build_dir):
+    """The match rule (docs/safety.md, "Braking with the predecessor"): a predecessor braking at -8 is followed at
+    -8 from the first step V2V says so, where the certificate alone accepts the controller's -5 (and spends the gap
+    down to d0 later, at the emergency capacity). Without V2V, the radar's slope says it from the second braking
+    step. A -4 brake is left to the controller; a brake beyond the capacity is met at the capacity."""
+    def node(**kw: float) -> ControllerNode:
+        n = ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
+            SdhlConfig(), dt=0.1, sensor_step=0.01, **kw))
+        n.lag_tracker.verified = True  # the model's lag was seen: the unverified-lag rule stays out of it
+        return n
+
+    on, off = node(), node(match=False)
+    assert _brake_behind(off, -8.0) == [-5.0, -5.0, -5.0] and off.stats.safety_reasons["match"] == 0
+    assert _brake_behind(on, -8.0) == [-8.0, -8.0, -8.0] and on.stats.safety_reasons["match"] == 3
+    assert on.stats.safety_interventions == 3 and on.stats.safety_emergency == 3
+    mild = node()
+    assert min(_brake_behind(mild, -4.0)) >= -5.0 and mild.stats.safety_reasons["match"] == 0
+    blind = node()
+    cmd = _brake_behind(blind, -8.0, v2v=False)
+    # the radar slope of two 0.01-rounded readings: -8 to within a reading's step over 0.1 s
+    assert cmd[0] >= -5.0 and all(-8.2 <= c <= -7.8 for c in cmd[1:]) and blind.stats.safety_reasons["match"] == 2
+    hard = node()
+    assert _brake_behind(hard, -10.0) == [hard.safety.params.a_emergency] * 3
 
 
 def test_steady_following_identifies_nothing_and_keeps_the_model_lag(build_dir):
