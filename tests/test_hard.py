@@ -151,7 +151,8 @@ def test_a_hard_brake_met_before_the_lag_is_seen_stops_behind_even_with_v2v_lost
     """Seed 5 of the same cell loses the leader's frames as it starts to brake: the baseline answers the radar with
     -0.5, -1, -1.5 m/s^2, which the model's 0.4 s certifies, and only its V2V-informed -2 -> -5 one period before
     the lag is identified. Without the unverified-lag rule its follower 1 hit the stopped leader at 3.2 m/s; with
-    it, the radar's slope (-8 m/s^2) triggers -9 two periods earlier and the car stops >= d0 behind."""
+    it, the radar's slope (-8 m/s^2) triggers -9 two periods earlier and the car stops >= d0 behind. The match rule
+    (docs/safety.md, "Braking with the predecessor") closes it too, on its own."""
     from hil_sim.campaigns import evaluate as ev
     from sdhl_runtime.safety import SafetyParams
 
@@ -163,10 +164,52 @@ def test_a_hard_brake_met_before_the_lag_is_seen_stops_behind_even_with_v2v_lost
     assert m["collisions"] == [0, 0] and min(m["final_standstill_gap"]) >= 2.0, m["final_standstill_gap"]
     assert m["safety_unverified_lag_steps"][0] > 0 and min(m["safety_assumed_lag"]) > 0.8
     base = SafetyParams.from_config
-    monkeypatch.setattr(SafetyParams, "from_config", classmethod(
-        lambda cls, config=None, **kw: base(config, **{**kw, "unverified_lag": config.vehicle.tau_a})))
-    off = ev.execute_run(spec, settings)["metrics"]
+
+    def without(**rules: object) -> dict:
+        monkeypatch.setattr(SafetyParams, "from_config", classmethod(
+            lambda cls, config=None, **kw: base(config, **{**kw, **rules})))
+        return ev.execute_run(spec, settings)["metrics"]
+
+    # the rule alone (the match rule off, as the layer was when this run collided)
+    off = without(unverified_lag=config.vehicle.tau_a, match=False)
     assert off["safety_unverified_lag_steps"] == [0, 0] and off["collisions"][0] == 1
+    assert without(match=False)["collisions"] == [0, 0]
+    # braking with the predecessor, once the radar shows the brake, closes it as well: defence in depth
+    matched = without(unverified_lag=config.vehicle.tau_a)
+    assert matched["collisions"] == [0, 0] and matched["safety_unverified_lag_steps"] == [0, 0]
+
+
+def test_braking_with_the_predecessor_keeps_the_gap_and_the_ttc_in_the_30_m_s_stop(
+        build_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The HV stops from 30 m/s at -8 m/s^2. The certificate alone lets both controllers brake at the comfort -5
+    and then rides its bound to rest d0 behind, where TTC dips to sqrt(2 d0 / A), about 0.7 s. The match rule
+    brakes with the predecessor from the start: both followers of both controllers keep metres of the gap, and
+    SDHL's min TTC is no longer below the baseline's (docs/safety.md, "Braking with the predecessor")."""
+    from hil_sim.campaigns import evaluate as ev
+    from sdhl_runtime.safety import SafetyParams
+
+    config = SdhlConfig()
+    settings = ev.Settings(config=config, build_dir=str(build_dir.resolve()),
+                           solver_digests=ev.solver_digests(config, build_dir))
+    cell = HardCell("hard", scenario="hv_stop_v30_a8", safety=True)
+
+    def runs() -> dict[str, dict]:
+        return {c: ev.execute_run(ev.RunSpec(cell, c, 0), settings)["metrics"] for c in ("sdhl", "baseline")}
+
+    on = runs()
+    base = SafetyParams.from_config
+    monkeypatch.setattr(SafetyParams, "from_config", classmethod(
+        lambda cls, config=None, **kw: base(config, **{**kw, "match": False})))
+    off = runs()
+    for ctrl in ("sdhl", "baseline"):
+        m, b = on[ctrl], off[ctrl]
+        assert m["collisions"] == b["collisions"] == [0, 0]
+        assert sum(r.get("match", 0) for r in m["safety_reasons"]) > 0
+        assert sum(r.get("match", 0) for r in b["safety_reasons"]) == 0
+        # the certificate's ride to d0 (and centimetres) against a kept gap
+        assert max(b["final_standstill_gap"]) <= 2.05 and min(m["final_standstill_gap"]) >= 2.3
+        assert min(b["min_ttc"]) < 0.8 and min(m["min_ttc"]) >= min(b["min_ttc"]) + 0.3
+    assert min(on["sdhl"]["min_ttc"]) >= min(on["baseline"]["min_ttc"])
 
 
 def test_unknown_hard_cell_exits_2(tmp_path: Path, build_dir: Path) -> None:

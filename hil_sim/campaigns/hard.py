@@ -394,6 +394,7 @@ def _per_run(run: dict[str, Any]) -> dict[str, Any]:
             "min_ps": low("min_ps"), "peak_decel": high("peak_decel"),
             "interventions": sum(m.get("safety_interventions") or [0]),
             "emergency": sum(m.get("safety_emergency_steps") or [0]), "min_slack": low("safety_min_slack"),
+            "matched": sum((r or {}).get("match", 0) for r in m.get("safety_reasons") or []),
             "final_gap": low("final_standstill_gap"), "accel_range": high("accel_range"), "rms_jerk": high("rms_jerk"),
             "out_of_bounds": int(m.get("commands_out_of_bounds") or 0)}
 
@@ -418,7 +419,8 @@ def summary(doc: dict[str, Any], case: str = "hard") -> list[dict[str, Any]]:
                     "collided": sum(r["collided"] for r in rows), "min_gap": worst("min_gap", min),
                     "min_ttc": worst("min_ttc", min), "min_ps": worst("min_ps", min),
                     "peak_decel": worst("peak_decel", max), "interventions": worst("interventions", sum),
-                    "emergency_steps": worst("emergency", sum), "min_slack": worst("min_slack", min),
+                    "emergency_steps": worst("emergency", sum), "matched_steps": worst("matched", sum),
+                    "min_slack": worst("min_slack", min),
                     "final_standstill_gap": worst("final_gap", min), "accel_range": worst("accel_range", max),
                     "rms_jerk": worst("rms_jerk", max),
                     "out_of_bounds": worst("out_of_bounds", sum)})
@@ -478,16 +480,17 @@ def report_lines(doc: dict[str, Any]) -> list[str]:
          "(hil_sim/hard.py defines them; docs/safety.md discusses the results).", "",
          "Worst over the seeds: *collided* counts runs with a follower contact; min TTC in s; P_s from TTC; peak "
          "deceleration in m/s² (the comfort bound is 5); *interventions* and *emergency* are safety-layer steps "
-         "(all runs, both followers); *slack* the smallest certified worst-case margin above d0 (m); *stand gap* "
+         "(all runs, both followers), *matched* those where it braked with a predecessor braking beyond the comfort "
+         "bound; *slack* the smallest certified worst-case margin above d0 (m); *stand gap* "
          "the smallest gap at the end when the platoon stands.", "",
          "| scenario | controller | layer | runs | collided | min gap (m) | min TTC (s) | min P_s | peak decel | "
-         "interventions | emergency | slack (m) | stand gap (m) |",
-         "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+         "interventions | emergency | matched | slack (m) | stand gap (m) |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         L.append(f"| {r['scenario']} | {r['controller']} | {r['safety']} | {r['runs']} | "
                  f"{'**' + str(r['collided']) + '**' if r['collided'] else '0'} | {_f(r['min_gap'])} | "
                  f"{_f(r['min_ttc'])} | {_f(r['min_ps'], 3)} | {_f(r['peak_decel'])} | {_f(r['interventions'])} | "
-                 f"{_f(r['emergency_steps'])} | {_f(r['min_slack'])} | {_f(r['final_standstill_gap'])} |")
+                 f"{_f(r['emergency_steps'])} | {_f(r['matched_steps'])} | {_f(r['min_slack'])} | {_f(r['final_standstill_gap'])} |")
     off = sorted({(r["scenario"], r["controller"]) for r in rows if r["safety"] == "off" and r["collided"]})
     on = sorted({(r["scenario"], r["controller"]) for r in rows if r["safety"] == "on" and r["collided"]})
     L += ["", "## Collisions", "",
