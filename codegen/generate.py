@@ -102,6 +102,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
         e=repr(w.e),
         M=repr(config.hinge_weight),
         per_depth=1 if w.node_weight == "per_depth" else 0,
+        depth_power=repr(float(w.depth_power)),
         risk_cvar=1 if (w.risk == "cvar" and config.hinge_weight > 0) else 0,
         cvar_scale=repr(1.0 / (1.0 - w.cvar_alpha)),
         sqrt2=repr(math.sqrt(2.0)),

@@ -8,7 +8,7 @@
 
 /* Per-depth aggregates, constants, and the hinge rows of the nodes whose gap error depends on U. A node's weight
  * pi is its realisation probability (eq. 16), or with PER_DEPTH its probability divided by its depth's summed
- * probability (weights.node_weight "per_depth").
+ * probability (weights.node_weight "per_depth"), raised to DEPTH_POWER (weights.depth_power, default 1).
  *
  * A hinge row M pi_i max(f_i(3) + h_d.U - e, 0) depends on node i only through (depth, offset f_i(3) - e), so rows
  * that agree in both are one row with the summed weight -- the same function of U, with fewer slacks. Siblings
@@ -29,6 +29,9 @@ void aggregate(ws_t *w) {
         /* each depth counts as a whole: a node's weight is its probability within its depth */
         for (d = 0; d <= N_H; ++d) w->depth_mass[d] = 0.0;
         for (i = 0; i < w->n_nodes; ++i) w->depth_mass[w->depth[i]] += w->prob[i];
+        if (DEPTH_POWER != 1.0)
+            for (d = 0; d <= N_H; ++d)
+                if (w->depth_mass[d] > 0.0) w->depth_mass[d] = pow(w->depth_mass[d], DEPTH_POWER);
     }
     for (i = 0; i < w->n_nodes; ++i) {
         double pi = PER_DEPTH ? w->prob[i] / w->depth_mass[w->depth[i]] : w->prob[i];

@@ -168,12 +168,13 @@ class NodeQP:
 
     def weights(self) -> np.ndarray:
         """Each node's weight in the cost: its probability pi (eq. 16), or with ``weights.node_weight`` "per_depth"
-        pi divided by the summed probability of the nodes at its depth."""
+        pi divided by the summed probability of the nodes at its depth, raised to ``weights.depth_power``."""
         pi = np.array(self.tree.prob, dtype=float)
         if self.config.weights.node_weight == "probability":
             return pi
         depth = np.array(self.tree.depth)
-        mass = {d: pi[depth == d].sum() for d in set(self.tree.depth)}
+        g = self.config.weights.depth_power
+        mass = {d: pi[depth == d].sum() ** g for d in set(self.tree.depth)}
         return np.array([p / mass[d] for p, d in zip(pi, depth)])
 
     def objective(self, U: np.ndarray) -> float:

@@ -58,6 +58,9 @@
 /* node weights of the cost: 0 the realisation probability pi (eq. 16); 1 pi over its depth's summed probability,
  * so that every depth the tree reaches weighs as much as a complete one (weights.node_weight "per_depth") */
 #define PER_DEPTH $per_depth
+/* PER_DEPTH: the depth's mass is raised to this power in the division (1: the plain per-depth weight; 0 would be
+ * the probability itself) */
+#define DEPTH_POWER $depth_power
 
 static const SDHL_SHARED double DT = $dt;
 /* variance of the leader's radar gap PRED_STEPS ahead from the background HV's own motion, sigma_hv^2 times

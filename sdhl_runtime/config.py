@@ -134,7 +134,8 @@ class DriverModel:
 RISKS = ("hinge", "cvar")
 # The node weights of the cost: "probability", each node's realisation probability (the paper's eq. 16), or
 # "per_depth", that probability divided by the summed probability of its depth, so that a best-first tree whose
-# deep levels hold little mass still weighs every stage of the horizon as a whole.
+# deep levels hold little mass still weighs every stage of the horizon as a whole. Between the two, per_depth with
+# ``depth_power`` g < 1 divides by the depth's mass to the power g (g = 0 is "probability", g = 1 "per_depth").
 NODE_WEIGHTS = ("probability", "per_depth")
 
 
@@ -151,6 +152,7 @@ class Weights:
     risk: str = "hinge"
     cvar_alpha: float = 0.9
     node_weight: str = "probability"  # one of NODE_WEIGHTS
+    depth_power: float = 1.0  # per_depth only: a node's weight is pi / (its depth's mass) ** depth_power
 
     def __post_init__(self) -> None:
         if len(self.Q) != 5:
@@ -165,6 +167,10 @@ class Weights:
         if self.node_weight not in NODE_WEIGHTS:
             raise ConfigError("weights.node_weight",
                               f"must be one of {', '.join(NODE_WEIGHTS)}, got {self.node_weight!r}")
+        if not 0.0 <= finite_number("weights.depth_power", self.depth_power) <= 1.0:
+            raise ConfigError("weights.depth_power", f"must be in [0, 1], got {self.depth_power}")
+        if self.depth_power != 1.0 and self.node_weight != "per_depth":
+            raise ConfigError("weights.depth_power", "applies to node_weight per_depth only")
         if self.risk not in RISKS:
             raise ConfigError("weights.risk", f"must be one of {', '.join(RISKS)}, got {self.risk!r}")
         # at alpha = 0 CVaR is the mean, linear in eta below the smallest loss: eta would have no optimum
@@ -302,6 +308,8 @@ class SdhlConfig:
         """What the generated library depends on (the spec hash's payload): everything but ``adapt``."""
         out = dataclasses.asdict(self)
         del out["adapt"], out["adapt_options"]
+        if self.weights.depth_power == 1.0:  # the default leaves earlier spec hashes valid
+            del out["weights"]["depth_power"]
         return out
 
     def params_json(self) -> dict[str, Any]:
@@ -320,6 +328,7 @@ class SdhlConfig:
             "risk": w.risk,
             "cvar_alpha": w.cvar_alpha,
             "node_weight": w.node_weight,
+            "depth_power": w.depth_power,
             "a_min": v.a_min,
             "a_max": v.a_max,
             "limits": v.limits,
@@ -390,9 +399,10 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
     weights = data.get("weights", {})
     if not isinstance(weights, Mapping):
         raise ConfigError("weights", "must be a JSON object of cost weights")
-    unknown = sorted(set(weights) - {"Q", "R", "e", "M", "node_weight"})
+    unknown = sorted(set(weights) - {"Q", "R", "e", "M", "node_weight", "depth_power"})
     if unknown:
-        raise ConfigError(f"weights.{unknown[0]}", "unknown field; valid fields: Q, R, e, M, node_weight")
+        raise ConfigError(f"weights.{unknown[0]}",
+                          "unknown field; valid fields: Q, R, e, M, node_weight, depth_power")
     risk = {**{k: (tuple(v) if k == "Q" and isinstance(v, list) else v) for k, v in weights.items()},
             **{k: data[k] for k in ("risk", "cvar_alpha") if k in data}}
     if risk:

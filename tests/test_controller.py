@@ -558,15 +558,18 @@ def test_iso15622_limits_bound_the_plan_by_speed_and_match_the_reference():
     assert at_bound >= 20
 
 
-@pytest.mark.parametrize("driver, risk", [("paper", "hinge"), ("calibrated", "hinge"), ("calibrated", "cvar")])
-def test_per_depth_node_weights_match_the_reference_and_weigh_every_depth(driver, risk):
-    """weights.node_weight "per_depth": every node's weight is its probability within its depth. The compiled
-    step against the node-by-node reference (Clarabel, on the reference's own weights, which sum to 1 at every
-    depth the tree reaches) and the DAQP backup."""
+@pytest.mark.parametrize("driver, risk, power", [("paper", "hinge", 1.0), ("calibrated", "hinge", 1.0),
+                                                 ("calibrated", "cvar", 1.0), ("calibrated", "hinge", 0.5)])
+def test_per_depth_node_weights_match_the_reference_and_weigh_every_depth(driver, risk, power):
+    """weights.node_weight "per_depth": every node's weight is its probability within its depth (with
+    ``depth_power`` g: over its depth's mass to the power g). The compiled step against the node-by-node reference
+    (Clarabel, on the reference's own weights, which sum to 1 at every depth the tree reaches, or to the mass to the
+    power 1 - g) and the DAQP backup."""
     from sdhl_runtime.config import load_driver_params
 
     base = load_driver_params(driver)
-    config = dataclasses.replace(base, weights=dataclasses.replace(base.weights, node_weight="per_depth", risk=risk))
+    config = dataclasses.replace(base, weights=dataclasses.replace(base.weights, node_weight="per_depth", risk=risk,
+                                                                   depth_power=power))
     ctrl, capped = controller(config), controller(config)
     capped.set_ipm_iter_cap(2)
     thin = 0
@@ -582,7 +585,8 @@ def test_per_depth_node_weights_match_the_reference_and_weigh_every_depth(driver
         w = qp.weights()
         depth = np.array(qp.tree.depth)
         for d in range(1, qp.tree.max_depth + 1):
-            assert w[depth == d].sum() == pytest.approx(1.0, abs=1e-12)
+            mass = np.array(qp.tree.prob)[depth == d].sum()
+            assert w[depth == d].sum() == pytest.approx(mass ** (1.0 - power), abs=1e-12)
         thin += int(np.array(qp.tree.prob)[depth == qp.tree.max_depth].sum() < 0.5)
     if driver == "calibrated":
         assert thin >= 10  # states whose deepest level holds under half the mass: there the weights differ
@@ -601,6 +605,33 @@ def test_node_weight_is_checked_and_read_from_a_params_file(tmp_path):
     config = load_driver_params(path)
     assert config.weights.node_weight == "per_depth" and config.params_json()["node_weight"] == "per_depth"
     assert spec_hash(config) != spec_hash(SdhlConfig())
+    # the power between the two weightings: checked, read, hashed (the default leaves the hash as it was)
+    for bad in (1.5, -0.1, math.nan):
+        with pytest.raises(ConfigError, match="weights.depth_power"):
+            Weights(node_weight="per_depth", depth_power=bad)
+    with pytest.raises(ConfigError, match="per_depth only"):
+        Weights(depth_power=0.5)
+    path.write_text(json.dumps({"driver": {}, "weights": {"node_weight": "per_depth", "depth_power": 0.5}}))
+    half = load_driver_params(path)
+    assert half.weights.depth_power == 0.5 and half.params_json()["depth_power"] == 0.5
+    assert spec_hash(half) not in (spec_hash(config), spec_hash(SdhlConfig()))
+    assert "depth_power" not in config.to_dict()["weights"]
+
+
+def test_depth_power_zero_is_the_probability_weighting():
+    """per_depth with depth_power 0 divides by nothing: the compiled step of the paper's probability weights,
+    command for command, on closed-loop and kink states (two differently generated libraries)."""
+    from sdhl_runtime.config import load_driver_params
+
+    base = load_driver_params("calibrated")
+    prob = dataclasses.replace(base, weights=dataclasses.replace(base.weights, node_weight="probability"))
+    zero = dataclasses.replace(base, weights=dataclasses.replace(base.weights, node_weight="per_depth",
+                                                                 depth_power=0.0))
+    a, b = controller(prob), controller(zero)
+    for s in [KINK_STATE, *STATES[:40], *_kink_sweep(20, seed=7)]:
+        ra, rb = a.step(s), b.step(s)
+        assert ra.ok and rb.ok and abs(ra.u0 - rb.u0) <= 1e-9 and ra.objective == pytest.approx(rb.objective,
+                                                                                               rel=1e-9)
 
 
 def test_the_calibrated_hinge_weight_does_not_turn_a_short_opening_gap_into_full_brake_then_full_throttle():
