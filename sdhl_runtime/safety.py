@@ -482,8 +482,8 @@ class SafetyLayer:
         how much older ``v_pred`` is than that sample (the predecessor may have braked at ``b_max`` meanwhile);
         ``tau``: the actuator lag for this call only (None: the assumed one, :attr:`tau_a`), at least the model's;
         ``braking``: the predecessor's measured acceleration for the match rule (``params.match``; None: ``a_pred``,
-        NaN: unknown): below ``a_min``, while the follower is not slower than the predecessor, the command is at
-        most ``max(braking, a_emergency)`` (reason ``MATCH``; certified, since a smaller command is).
+        NaN or infinite: unknown): below ``a_min``, while the follower is not slower than the predecessor, the
+        command is at most ``max(braking, a_emergency)`` (reason ``MATCH``; certified, since a smaller command is).
 
         Never raises. An unusable gap (NaN, inf, < 0), speed (NaN, > ``SPEED_MAX``) or age gives ``a_emergency``
         with reason ``INVALID_INPUT``; a missing ``a`` or ``u_prev`` is replaced by ``a_max`` (conservative), a
@@ -635,7 +635,7 @@ class SafetyLayer:
                 s_u += cushion
         if p.match:
             m = _num(a_pred if braking is None else braking)
-            if m < a_min and v > 0.0 and v >= vp:
+            if math.isfinite(m) and m < a_min and v > 0.0 and v >= vp:  # an infinite reading is no reading
                 m = m if m > a_e else a_e
                 if m < u:
                     u, reason, s_u = m, Reason.MATCH, slack(m)

@@ -785,6 +785,8 @@ def test_the_match_rule_brakes_with_a_predecessor_beyond_the_comfort_bound_while
     # the radar's estimate stands in for a missing V2V acceleration; an explicit unknown is unknown
     assert LAYER.filter(P.a_min, *args, a_pred=math.nan, u_prev=0.0, braking=-8.0).u == -8.0
     assert LAYER.filter(P.a_min, *args, a_pred=-8.0, u_prev=0.0, braking=math.nan) == alone
+    for junk in (-math.inf, math.inf, "x", None):  # a reading that is no number is no reading, as for the certificate
+        assert LAYER.filter(0.0, *args, a_pred=junk, u_prev=0.0) == BOUND.filter(0.0, *args, a_pred=junk, u_prev=0.0)
     same = [((20.0, 25.0, 0.0, 26.0), -8.0),  # the follower is slower: the gap opens already
             ((20.0, 25.0, 0.0, 25.0), P.a_min),  # a brake normal control can follow
             ((20.0, 0.0, 0.0, 0.0), -8.0)]  # at rest
