@@ -457,3 +457,24 @@ def test_bad_adaptation_arguments_are_one_line_errors(args, field, tmp_path):
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and field in lines[0] and "Traceback" not in proc.stderr
+
+
+def test_adaptation_over_the_paper_branching_is_warned_about(tmp_path, capsys):
+    """Adaptation is validated with Gauss-Hermite branching only: over Table 2's fixed intervals the CLI says so in
+    one line (it brings SDHL to about 3 m in the hard grid's stop-and-go; docs/adaptation.md). The calibrated file,
+    or adaptation off, is silent."""
+    import argparse
+
+    from sdhl_runtime.cli.common import ADAPT_PAPER_WARNING, config_from_args
+
+    def stderr(**kw: object) -> str:
+        config_from_args(argparse.Namespace(**kw))
+        return capsys.readouterr().err
+
+    assert stderr(driver_params=None, adapt="on") == f"sdhl: {ADAPT_PAPER_WARNING}\n"
+    params = tmp_path / "p.json"
+    params.write_text('{"driver": {}, "adapt": "on"}')
+    assert ADAPT_PAPER_WARNING in stderr(driver_params=params, adapt=None)
+    assert stderr(driver_params=params, adapt="off") == ""
+    assert stderr(driver_params="calibrated", adapt="on") == ""
+    assert stderr(driver_params=None, adapt=None) == ""

@@ -43,6 +43,19 @@ def add_bus(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--channel", default=None, help="bus channel (default: a fresh virtual channel, or vcan0)")
 
 
+# Online adaptation is validated with Gauss-Hermite branching (the calibrated file). With the paper's fixed intervals
+# the adapted sigma0 moves the plan: in the hard grid's stop-and-go it runs to its cap, and SDHL stops about 3 m
+# behind where it stops 12 m behind without adaptation (docs/adaptation.md, "With the paper's branching").
+ADAPT_PAPER_WARNING = ("warning: online adaptation with branching 'paper' is not validated; in the hard grid's "
+                       "stop-and-go it brings SDHL to about 3 m (docs/adaptation.md)")
+
+
+def warn_adapt(config: SdhlConfig, adapt: bool | None = None) -> None:
+    """One line on stderr when ``config`` (or ``adapt``) turns on adaptation over the paper's branching."""
+    if (config.adapt if adapt is None else adapt) and config.driver.branching == "paper":
+        print(f"sdhl: {ADAPT_PAPER_WARNING}", file=sys.stderr)
+
+
 def config_from_args(args: argparse.Namespace, controller: str | None = None) -> SdhlConfig:
     config = SdhlConfig(controller=controller or getattr(args, "controller", None) or "sdhl")
     nodes = getattr(args, "nodes_single", None)
@@ -52,6 +65,7 @@ def config_from_args(args: argparse.Namespace, controller: str | None = None) ->
         config = load_driver_params(args.driver_params, config)
     if getattr(args, "adapt", None) in ("on", "off"):
         config = config.with_adapt(parse_adapt(args.adapt))
+    warn_adapt(config)
     return config
 
 
