@@ -489,8 +489,9 @@ def report_lines(doc: dict[str, Any]) -> list[str]:
     for r in rows:
         L.append(f"| {r['scenario']} | {r['controller']} | {r['safety']} | {r['runs']} | "
                  f"{'**' + str(r['collided']) + '**' if r['collided'] else '0'} | {_f(r['min_gap'])} | "
-                 f"{_f(r['min_ttc'])} | {_f(r['min_ps'], 3)} | {_f(r['peak_decel'])} | {_f(r['interventions'])} | "
-                 f"{_f(r['emergency_steps'])} | {_f(r['matched_steps'])} | {_f(r['min_slack'])} | {_f(r['final_standstill_gap'])} |")
+                 f"{_f(r['min_ttc'])} | {_f(r['min_ps'], 3)} | "
+                 + " | ".join(_f(r[k]) for k in ("peak_decel", "interventions", "emergency_steps", "matched_steps",
+                                                 "min_slack", "final_standstill_gap")) + " |")
     off = sorted({(r["scenario"], r["controller"]) for r in rows if r["safety"] == "off" and r["collided"]})
     on = sorted({(r["scenario"], r["controller"]) for r in rows if r["safety"] == "on" and r["collided"]})
     L += ["", "## Collisions", "",

@@ -50,9 +50,10 @@ ADAPT_PAPER_WARNING = ("warning: online adaptation with branching 'paper' is not
                        "stop-and-go it brings SDHL to about 3 m (docs/adaptation.md)")
 
 
-def warn_adapt(config: SdhlConfig, adapt: bool | None = None) -> None:
-    """One line on stderr when ``config`` (or ``adapt``) turns on adaptation over the paper's branching."""
-    if (config.adapt if adapt is None else adapt) and config.driver.branching == "paper":
+def warn_adapt(config: SdhlConfig, adapt: bool) -> None:
+    """One line on stderr when ``adapt`` is on for SDHL (the baseline has no leader model) over the paper's
+    branching: once per command, from the SDHL configuration of :func:`config_from_args`."""
+    if adapt and config.controller == "sdhl" and config.driver.branching == "paper":
         print(f"sdhl: {ADAPT_PAPER_WARNING}", file=sys.stderr)
 
 
@@ -65,7 +66,7 @@ def config_from_args(args: argparse.Namespace, controller: str | None = None) ->
         config = load_driver_params(args.driver_params, config)
     if getattr(args, "adapt", None) in ("on", "off"):
         config = config.with_adapt(parse_adapt(args.adapt))
-    warn_adapt(config)
+    warn_adapt(config, config.adapt or getattr(args, "adapt", None) == "both")  # both: evaluate runs it on too
     return config
 
 

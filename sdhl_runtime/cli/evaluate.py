@@ -16,8 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
-from .common import (add_adapt, add_build_dir, add_driver_params, add_json, config_from_args, print_json, warn_adapt,
-                     writable_dir)
+from .common import add_adapt, add_build_dir, add_driver_params, add_json, config_from_args, print_json, writable_dir
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -284,7 +283,6 @@ def _adapt_both(args: argparse.Namespace, config: Any, cells: list[Any]) -> int:
         src, dst = (stores[mode].path(ev.RunSpec(cell, "baseline", 0)) for mode in ("off", "on"))
         if src.exists() and not dst.exists():
             shutil.copy2(src, dst)
-    warn_adapt(config, True)
     code = _campaign(args, config.with_adapt(True), cells, outs["on"], emit=not args.json)
     if code != 0:
         return code
