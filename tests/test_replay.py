@@ -40,7 +40,12 @@ def test_sil_replay_runs_closed_loop_and_background_matches_record(tmp_path):
 
 
 def test_sil_replay_unknown_pair_exits_2(tmp_path):
+    """An unknown pair is bad input: one line, exit 2, before any solver is built (an empty build folder stays
+    empty; building first printed a second line whenever the solver was stale)."""
+    empty = tmp_path / "solvers"
     out = subprocess.run([sys.executable, "-m", "sdhl_runtime.cli", "sil", "--replay", "99999", "--data", str(NGSIM),
-                          "--out", str(tmp_path)], capture_output=True, text=True, cwd=ROOT)
+                          "--out", str(tmp_path / "out"), "--build-dir", str(empty)],
+                         capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 2 and "unknown pair id 99999" in out.stderr
     assert len(out.stderr.strip().splitlines()) == 1
+    assert not empty.exists() or not any(empty.iterdir())

@@ -97,8 +97,8 @@ def run_one(args: argparse.Namespace, controller: str, out: Path) -> dict[str, A
 
         faults = load_schedule(args.faults)
     config = config_from_args(args, controller=controller)
+    profile, scenario = _profile(args)  # bad input (an unknown pair, a bad CSV) before any solver build
     _ensure_solver(config, args.build_dir, not args.no_generate)
-    profile, scenario = _profile(args)
     options = SilOptions(
         profile=profile, n_followers=args.followers, controller=controller, seed=args.seed,
         duration=args.duration, bus=args.bus, channel=args.channel, realtime=args.realtime,
