@@ -43,6 +43,9 @@ sensor dropout at speed) and ``stats.safety_skipped`` counts the step. The lag t
 until the actuator monitor identifies a slower one; before any step has shown the actuator's lag at all, a
 predecessor braking harder than ``a_min`` (V2V, or the radar's two-period slope without it) also gets the
 certificate under ``SafetyParams.unverified_lag``, and the smaller command is sent (``stats.safety_unverified_lag``).
+The layer's match rule brakes with a predecessor braking harder than ``a_min``: on its V2V acceleration only as far
+as the radar confirms it (the last period's mean by ego speed + range rate, ``SafetyParams.match_tolerance``), so a
+forged V2V brake from a car the radar sees cruising is not followed; on the radar's two-period slope without V2V.
 The layer does not cover a controller that hangs (no step, no command: the actuator's own timeout must act) nor an
 actuator that does not follow (docs/safety.md).
 
@@ -228,6 +231,8 @@ class ControllerNode:
         # the predecessor's braking from the radar alone (the slope of ego speed + range rate over two periods), for
         # the safety layer's unverified-lag rule when its V2V acceleration is missing (docs/safety.md)
         self.pred_slope = WindowSlope(window_s=2.0 * period_s, period_s=period_s, max_gap_s=1.5 * period_s)
+        # its mean acceleration over the last period, by the radar: how far a V2V hard brake is confirmed
+        self.pred_rate = WindowSlope(window_s=period_s, period_s=period_s, max_gap_s=1.5 * period_s)
         # the background HV's acceleration (the step's IN_A_HV): the slope of its speed, the leader's broadcast
         # speed plus its radar range rate, over the last driver_model.HV_ACCEL_WINDOW_S
         self.hv = WindowSlope(period_s=period_s, max_gap_s=(self.timing.stale_periods + 0.5) * period_s)
@@ -555,7 +560,8 @@ class ControllerNode:
         # the predecessor's braking: its V2V acceleration when fresh, else the radar's two-period slope
         braking = a_pred if math.isfinite(a_pred) else self.pred_slope.value
         braking = math.nan if braking is None else braking
-        d = layer.filter(command, *inputs, u_prev=u_prev, age=age, v_pred_age=v_pred_age, braking=braking)
+        matched = self._confirmed_braking(a_pred, braking)
+        d = layer.filter(command, *inputs, u_prev=u_prev, age=age, v_pred_age=v_pred_age, braking=matched)
         # Before any excited step has shown the actuator's lag, a predecessor braking harder than the comfort bound
         # (by V2V, or by the radar when V2V is missing) is met as if the actuator were as slow as unverified_lag:
         # the smaller command of the two certificates (docs/safety.md, "Before the lag is seen")
@@ -563,7 +569,7 @@ class ControllerNode:
         if tracker is not None and not tracker.verified and layer.params.unverified_lag > layer.tau_a:
             if braking < layer.params.a_min:
                 slow = layer.filter(command, *inputs, u_prev=u_prev, age=age, v_pred_age=v_pred_age,
-                                    tau=layer.params.unverified_lag, braking=braking)
+                                    tau=layer.params.unverified_lag, braking=matched)
                 if slow.u < d.u:
                     d = slow
                     st.safety_unverified_lag += 1
@@ -593,6 +599,17 @@ class ControllerNode:
             plan = (u,) + tuple(plan[1:])
         return u, plan
 
+    def _confirmed_braking(self, a_pred: float, braking: float) -> float:
+        """The braking the match rule follows: a V2V reading only as far as the radar confirms it (the last
+        period's mean acceleration plus ``match_tolerance``; NaN while the radar has no period yet); the radar's
+        own slope when V2V is missing. The unverified-lag rule's trigger keeps the unconfirmed ``braking``: it
+        only certifies with a slower lag, it never brakes harder than that certificate needs."""
+        if not math.isfinite(a_pred):
+            return braking
+        rate = self.pred_rate.value
+        assert self.safety is not None
+        return math.nan if rate is None else max(a_pred, rate - self.safety.params.match_tolerance)
+
     def _watch_hv(self) -> None:
         """Feed the HV's speed (leader speed + its radar range rate) to its slope once per new leader radar sample."""
         cur = self._latest[(LeaderRadar, None)].cur
@@ -618,6 +635,7 @@ class ControllerNode:
         self._lead_sample = cur
         self.lead.update(cur.at_ns / 1e9, cur.message.radar_range_rate, ego.accel)  # type: ignore[attr-defined]
         self.pred_slope.update(cur.at_ns / 1e9, ego.speed + cur.message.radar_range_rate)  # type: ignore[attr-defined]
+        self.pred_rate.update(cur.at_ns / 1e9, ego.speed + cur.message.radar_range_rate)  # type: ignore[attr-defined]
 
     @property
     def applied(self) -> Applied:

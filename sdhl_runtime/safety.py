@@ -138,6 +138,11 @@ class SafetyParams:
     # slower than it is matched: the command is at most its deceleration (down to a_emergency), so the gap the
     # follower has is kept instead of spent down to d0 (docs/safety.md, "Braking with the predecessor").
     match: bool = True
+    # A V2V hard brake is matched only as far as the ego's own radar confirms it: the predecessor's mean
+    # acceleration over the last period (ego speed + range rate) plus this tolerance, which covers the readings'
+    # step and the lag of an actuator within one period. A forged or faulty V2V brake from a car the radar sees
+    # cruising is then not followed (docs/safety.md, "What it trusts").
+    match_tolerance: float = 1.0
 
     def __post_init__(self) -> None:
         positive_number("safety.b_max", self.b_max)
@@ -152,6 +157,7 @@ class SafetyParams:
         if positive_number("safety.tau_max", self.tau_max) < self.tau_a:
             raise ConfigError("safety.tau_max", f"must be >= tau_a = {self.tau_a}, got {self.tau_max}")
         non_negative_number("safety.lag_hysteresis", self.lag_hysteresis)
+        non_negative_number("safety.match_tolerance", self.match_tolerance)
         if not isinstance(self.match, bool):
             raise ConfigError("safety.match", f"must be true or false, got {self.match!r}")
         if self.unverified_lag is None:

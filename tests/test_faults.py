@@ -319,6 +319,7 @@ SCENARIOS = {
     "corrupt": (10.0, 0.5, ("rejected:bad_crc",), {}),
     "spoof": (10.0, 0.0, ("rejected:implausible_speed",), {1: "ACC", 2: "ACC"}),
     "spoof_ramp": (10.0, 2.0, ("rejected:implausible_",), {1: "ACC", 2: "ACC"}),
+    "spoof_brake": (10.0, 0.1, ("rejected:implausible_accel",), {}),
     "stuck": (2.0, 1.5, ("rejected:implausible_", "actuator_mismatch"), {1: "STOP", 2: "ACC"}),
     "noise": (10.0, None, (), {}),
     "noise_large": (10.0, 0.3, ("rejected:implausible_",), {}),
@@ -358,6 +359,18 @@ def test_fault_scenario(build_dir, name):
     st = [n.stats for n in run.nodes]
     assert all(s.received == s.accepted + s.ignored + sum(s.rejected.values()) for s in st)
     assert set().union(*(s.rejected for s in st)) <= set(can_dbc.REJECT_REASONS) | set(PLAUSIBILITY_REJECT_REASONS)
+
+
+@pytest.mark.parametrize("controller", ["sdhl", "baseline"])
+def test_a_forged_hard_brake_does_not_make_the_layer_brake_beyond_the_comfort_bound(build_dir, controller):
+    """``spoof_brake``: valid-E2E leader frames report -9 m/s^2 for 2 s of steady cruise. The plausibility check
+    rejects every other frame; the accepted ones reach the controller and the layer. The layer's match rule follows a
+    V2V brake only as far as the ego's radar confirms it, so no step brakes beyond the comfort bound (with V2V
+    alone, 2 steps at -9 for SDHL's follower 1 and 1 for the baseline's)."""
+    run, m = sil(build_dir, BUILTIN["spoof_brake"], controller=controller, solve_timeout_ms=50.0)
+    assert m["rejected_frames"].get("implausible_accel", 0) >= 10
+    assert m["safety_emergency_steps"] == [0, 0] and all(n.stats.safety_reasons["match"] == 0 for n in run.nodes)
+    assert m["collisions"] == [0, 0] and min(m["min_gap"]) > 10.0
 
 
 @pytest.mark.parametrize("name", ["solver_timeout", "solver_nonfinite", "stuck", "drop"])

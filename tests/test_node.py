@@ -736,6 +736,43 @@ def test_a_predecessor_braking_beyond_the_comfort_bound_is_matched_while_the_fol
     assert _brake_behind(hard, -10.0) == [hard.safety.params.a_emergency] * 3
 
 
+def test_a_forged_v2v_brake_from_a_cruising_predecessor_is_not_matched(build_dir):
+    """A V2V frame that passes E2E but lies (-9 m/s^2 from a predecessor the radar sees cruising) is matched only as
+    far as the radar confirms it, so the layer does not brake at the emergency capacity on it (it did: -9 on every
+    step the forgery lasted, since the plausibility check rejects only every other frame). Normal control may
+    still brake within the comfort bounds on it (docs/safety.md, "What it trusts"). A genuine -8 brake, which the
+    radar sees within the same period, is still matched from its first step."""
+    def run(match_tolerance: float | None = None) -> tuple[list[float], ControllerNode]:
+        kw = {} if match_tolerance is None else {"match_tolerance": match_tolerance}
+        node = ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
+            SdhlConfig(), dt=0.1, sensor_step=0.01, **kw))
+        node.lag_tracker.verified = True
+        p = Platoon(2)
+        e = p.enc
+        for n in range(20):
+            feed(node, p.all(), n * PERIOD)
+            node.tick(n * PERIOD)
+        sent = []
+        for n in range(20, 40):  # 2 s of forged frames: speed and position consistent, the acceleration -9
+            frames = p.leader() + [e.encode(VehicleState(1, p.v, -9.0)), e.encode(VehiclePosition(1, 980.5)),
+                                   e.encode(VehiclePlan(1, (0.0, 0.0)))] + p.ego()
+            feed(node, frames, n * PERIOD)
+            sent.append(outputs(node.tick(n * PERIOD))[AccelCommand].accel)
+        return sent, node
+
+    sent, node = run()
+    assert node.stats.rejected.get("implausible_accel", 0) > 0  # caught, but only on every other frame
+    assert min(sent) >= node.config.vehicle.a_min and node.stats.safety_reasons["match"] == 0
+    assert node.stats.safety_emergency == 0
+    # an unbounded tolerance is the V2V-only rule: it brakes at the capacity for the whole forgery
+    blind, blind_node = run(match_tolerance=1e9)
+    assert blind == [blind_node.safety.params.a_emergency] * 20 and blind_node.stats.safety_reasons["match"] == 20
+    genuine = ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
+        SdhlConfig(), dt=0.1, sensor_step=0.01))
+    genuine.lag_tracker.verified = True
+    assert _brake_behind(genuine, -8.0) == [-8.0, -8.0, -8.0] and genuine.stats.safety_reasons["match"] == 3
+
+
 def test_steady_following_identifies_nothing_and_keeps_the_model_lag(build_dir):
     node = ControllerNode(follower_index=2, build_dir=build_dir)
     p = Platoon(2)

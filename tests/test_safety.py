@@ -799,6 +799,9 @@ def test_the_match_rule_brakes_with_a_predecessor_beyond_the_comfort_bound_while
     assert BOUND.filter(P.a_min, *tight, a_pred=-6.0, u_prev=0.0).u < -6.0
     with pytest.raises(ConfigError, match="safety.match"):
         SafetyParams(match=1)
+    for bad in (-0.5, math.nan, "1"):
+        with pytest.raises(ConfigError, match="safety.match_tolerance"):
+            SafetyParams(match_tolerance=bad)
 
 
 @pytest.mark.parametrize("v0, gap0, b", [(30.0, 17.9, 9.0), (17.0, 15.0, 9.0), (25.0, 15.0, 8.0), (10.0, 8.0, 9.0)])

@@ -26,7 +26,7 @@ from ..jobs import ProcessPool, RunStore, fmt_cell, progress_bar, write_text_ato
 
 CASES = {1: (2.0, 2.0), 2: (-6.0, 5.0)}  # case -> (accel, range), as `sdhl sil`'s defaults
 MODES = ("SDHL", "ACC", "STOP")
-RECORD_VERSION = 1  # of a stored run's result; a change makes every stored run stale
+RECORD_VERSION = 2  # of a stored run's result; a change makes every stored run stale
 
 
 def plan_jobs(schedules: Sequence[Any], controllers: Sequence[str], cases: Sequence[int], seeds: int,
@@ -90,6 +90,7 @@ def run_job(job: dict[str, Any]) -> dict[str, Any]:
         "node_exceptions": metrics.get("node_exceptions", 0),
         "rejected_frames": metrics.get("rejected_frames", {}),
         "missed_commands": metrics.get("missed_commands", 0),
+        "emergency_steps": sum(metrics.get("safety_emergency_steps", [])),
         "faults": metrics.get("faults", []),
     })
     return out
@@ -134,6 +135,7 @@ def summarize(results: list[dict[str, Any]], schedules: list[Any]) -> dict[str, 
             "exceptions": sum((r["exception"] is not None) + r["node_exceptions"] for r in runs),
             "partial_runs": sum(bool(r["partial"]) for r in runs),
             "rejected_frames": sum(sum(r["rejected_frames"].values()) for r in runs),
+            "emergency_steps": sum(r.get("emergency_steps", 0) for r in runs),
         })
     verdict: dict[str, Any] = {}
     for controller in sorted({r["controller"] for r in results}, key=lambda c: (c != "sdhl", c)):
@@ -158,7 +160,7 @@ def summarize(results: list[dict[str, Any]], schedules: list[Any]) -> dict[str, 
 
 
 _HEADER = ("fault", "case", "ctrl", "runs", "coll", "min gap", "SDHL%", "ACC%", "STOP%", "detected",
-           "latency med/max s", "first evidence", "oob", "exc")
+           "latency med/max s", "first evidence", "emerg", "oob", "exc")
 
 
 def _table_rows(summary: dict[str, Any]) -> list[tuple[str, ...]]:
@@ -175,7 +177,7 @@ def _table_rows(summary: dict[str, Any]) -> list[tuple[str, ...]]:
         pct = row["time_in_mode_pct"]
         out.append((row["fault"], str(row["case"]), row["controller"], str(row["runs"]), str(row["collisions"]),
                     _fmt(row["min_gap"]), _fmt(pct["SDHL"]), _fmt(pct["ACC"]), _fmt(pct["STOP"]), det, lat, by,
-                    str(row["commands_out_of_bounds"]), str(row["exceptions"])))
+                    str(row["emergency_steps"]), str(row["commands_out_of_bounds"]), str(row["exceptions"])))
     return out
 
 
@@ -196,7 +198,8 @@ def format_markdown(summary: dict[str, Any], meta: dict[str, Any]) -> str:
              f"wall time {meta['wall_s']:.0f} s with {meta['workers']} workers"
              + (" -- **partial: interrupted**" if meta["partial"] else "") + ".", "",
              "`detected` is runs with the fault detected / runs (`t`: tolerated by design, detection reported); "
-             "latency from the fault's onset to the first evidence (docs/faults.md); `oob` AccelCommand frames "
+             "latency from the fault's onset to the first evidence (docs/faults.md); `emerg` steps the safety layer "
+             "braked beyond the comfort bound; `oob` AccelCommand frames "
              "outside [a_min, a_max]; `exc` exceptions.", "",
              "| " + " | ".join(_HEADER) + " |", "|" + "|".join("---" for _ in _HEADER) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in _table_rows(summary)]

@@ -404,6 +404,10 @@ BUILTIN: tuple[dict[str, Any], ...] = (
                                           "its acceleration raised to match.",
      "faults": [{"kind": "spoof", "messages": ["LeaderState"], "start": 15.0, "end": 25.0, "mode": "replace",
                  "ramp": {"speed": 0.5}, "offset": {"accel": 0.5}}]},
+    {"name": "spoof_brake", "description": "A forged hard brake: valid-E2E LeaderState frames report -9 m/s^2 "
+                                           "while the leader keeps its speed.",
+     "faults": [{"kind": "spoof", "messages": ["LeaderState"], "start": 6.0, "end": 8.0, "mode": "replace",
+                 "set": {"accel": -9.0}}]},
     {"name": "stuck", "description": "Follower 1's sensor frames repeat the values of t = 10 s, counters correct.",
      "faults": [{"kind": "stuck", "messages": ["EgoSensors_1"], "start": 10.0, "end": 30.0}]},
     {"name": "noise", "description": "Realistic sensor noise on both followers; tolerated by design.",
