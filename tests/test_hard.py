@@ -61,10 +61,18 @@ def test_scenario_details_hold_what_they_say() -> None:
     extra["world_hook"](w)
     lead = w.leader
     assert isinstance(lead, ScriptedLeader)
-    speeds = []
+    speeds, reported = [lead.speed], []
     for _ in range(round(duration / cfg.vehicle.dt)):
         lead.step(0.0)
         speeds.append(lead.speed)
+        reported.append(lead.accel)
+    # the IMU's report is the mean acceleration of the last step, also in the step the brake starts between two
+    # samples (it was the value at the step's start: 0 while the speed fell by 0.5 m/s, a plausibility rejection)
+    means = np.diff(speeds) / cfg.vehicle.dt
+    assert np.allclose(reported, np.where(np.asarray(speeds[1:]) > 0.0, means, 0.0), atol=1e-9)
+    onset = int(np.flatnonzero(means < 0)[0])
+    assert -9.0 < reported[onset] < 0.0 or reported[onset] == pytest.approx(-9.0)
+    speeds = speeds[1:]
     react = (np.flatnonzero(np.diff(speeds) < 0)[0]) * cfg.vehicle.dt - settle
     assert 0.6 - 0.11 <= react <= 1.0 + 0.11  # the drawn reaction time
     assert speeds[-1] == 0.0 and min(np.diff(speeds)) / cfg.vehicle.dt >= -9.0 - 1e-9
@@ -148,14 +156,26 @@ def test_a_lag_first_seen_in_the_emergency_still_stops_at_least_d0_behind(build_
 
 def test_a_hard_brake_met_before_the_lag_is_seen_stops_behind_even_with_v2v_lost_at_its_onset(
         build_dir: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Seed 5 of the same cell loses the leader's frames as it starts to brake: the baseline answers the radar with
-    -0.5, -1, -1.5 m/s^2, which the model's 0.4 s certifies, and only its V2V-informed -2 -> -5 one period before
-    the lag is identified. Without the unverified-lag rule its follower 1 hit the stopped leader at 3.2 m/s; with
-    it, the radar's slope (-8 m/s^2) triggers -9 two periods earlier and the car stops >= d0 behind. The match rule
-    (docs/safety.md, "Braking with the predecessor") closes it too, on its own."""
+    """Seed 5 of the same cell, with the leader's frames lost for 0.2 s as it starts to brake (a drop at its onset,
+    10.7 s): the baseline answers the radar with mild commands, which the model's 0.4 s certifies, and only then
+    its V2V-informed -5, before the lag is identified. Without the unverified-lag rule and the match rule its
+    follower 1 hits the stopped leader; the unverified-lag rule (the radar's slope triggers it), or the match rule
+    (docs/safety.md, "Braking with the predecessor"), each closes it on its own. (The hard grid's seed 5 lost the
+    frame by itself until the scripted leader reported its acceleration one step late, which the followers'
+    plausibility check rejected; HARD_VERSION 4.)"""
     from hil_sim.campaigns import evaluate as ev
+    from hil_sim.harness.faults import schedule_from_mapping
     from sdhl_runtime.safety import SafetyParams
 
+    plain = HardCell.sil_extras
+
+    def with_drop(self: HardCell, seed: int, settle: float, duration: float, config: SdhlConfig) -> dict:
+        out = plain(self, seed, settle, duration, config)
+        out["faults"] = schedule_from_mapping({"name": "onset_loss", "faults": [
+            {"kind": "drop", "messages": ["Leader*"], "start": 10.65, "end": 10.85}]}, source="onset_loss")
+        return out
+
+    monkeypatch.setattr(HardCell, "sil_extras", with_drop)
     config = SdhlConfig()
     settings = ev.Settings(config=config, build_dir=str(build_dir.resolve()),
                            solver_digests=ev.solver_digests(config, build_dir))

@@ -55,8 +55,9 @@ from ..traffic.world import simulated_human
 
 # bump when a scenario's definition changes (it is in every run's fingerprint); 2: the node's layer assumes an
 # identified lag, the warm-up scenario; 3: the lag identified from the first hard step, the layer's quantisation
-# cushion (a record of an earlier layer is not reused)
-HARD_VERSION = 3
+# cushion (a record of an earlier layer is not reused); 4: the scripted leader reports the mean acceleration of
+# its last step (a brake starting between samples was reported one step late)
+HARD_VERSION = 4
 STANDSTILL_SPEED = 0.05  # m/s: a follower slower than this counts as standing
 
 
@@ -146,11 +147,11 @@ class ScriptedLeader:
     """A leader that drives a given profile exactly (the attributes :class:`hil_sim.world.World` reads of its
     :class:`~hil_sim.vehicles.HumanLeader`): a replayed human, not the driver model."""
 
-    __slots__ = ("_a", "_n", "_v", "_x", "accel", "drawn_accel", "position", "speed")
+    __slots__ = ("_dt", "_n", "_v", "_x", "accel", "drawn_accel", "position", "speed")
 
     def __init__(self, profile: PiecewiseAccelProfile, dt: float, n_steps: int) -> None:
         s = profile.sample(dt, n_steps)
-        self._x, self._v, self._a = s.distance.tolist(), s.speed.tolist(), s.accel.tolist()
+        self._x, self._v, self._dt = s.distance.tolist(), s.speed.tolist(), dt
         self._n = 0
         self.position, self.speed, self.accel = self._x[0], self._v[0], 0.0
         self.drawn_accel = 0.0
@@ -159,8 +160,11 @@ class ScriptedLeader:
         n = min(self._n + 1, len(self._x) - 1)
         self._n = n
         self.position, self.speed = self._x[n], self._v[n]
-        # what the leader's IMU reports at t_n: the acceleration over the last step (0 once it stands)
-        self.accel = self._a[n - 1] if self.speed > 0.0 else 0.0
+        # what the leader's IMU reports at t_n: the acceleration over the last step (0 once it stands), its mean, so
+        # a brake that starts between two samples is reported in the step it starts (the profile's value at t_n-1
+        # was the acceleration before it: 0 while the speed had dropped by 0.5 m/s, which the followers' plausibility
+        # check rejected)
+        self.accel = (self._v[n] - self._v[n - 1]) / self._dt if self.speed > 0.0 and n > 0 else 0.0
         self.drawn_accel = self.accel
 
 
