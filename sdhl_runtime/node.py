@@ -305,6 +305,9 @@ class ControllerNode:
         # Plausibility first: a rejected frame must not consume its counter value, or an attacker's frame would
         # make the genuine one that follows it with the same counter look like a repetition.
         problem = self.plausibility.check_frame(message, now_ns, track.cur)
+        if isinstance(message, (LeaderState, VehicleState)):
+            problem = self._across_rejected(track, message, now_ns, problem)
+            track.received, track.received_failed = Sample(message, now_ns, decoded.counter), problem is not None
         if problem is None:
             problem = self.monitor.check(decoded.frame_id, decoded.counter)
         if problem is not None:
@@ -318,6 +321,20 @@ class ControllerNode:
         fresh_fix = position is None or track.cur is None or position != track.cur.message.position  # type: ignore
         track.push(Sample(message, now_ns, decoded.counter, fresh_fix))
         self.stats.accepted += 1
+
+    def _across_rejected(self, track: Track, message: object, now_ns: int, problem: str | None) -> str | None:
+        """A V2V motion frame compared with an accepted one older than ``stale_periods`` (the message is stale:
+        its frames have been failing), right after a frame of the same sender that failed its motion check, must
+        agree with that frame too (the same check, one period apart). The check against the old accepted frame
+        widens with the gap (``PlausibilityLimits.jerk_max``), so after about a second it would pass a forgery
+        again and bring the node back to SDHL on it. A single bad frame (a glitch) is not held against the next
+        one: that is compared with the accepted frame two periods back, tightly enough. Gaps without a failure
+        (lost frames) and a genuine sender next to an injected forgery or a replay are checked as before."""
+        if problem is not None or not track.received_failed or track.received is None or track.cur is None:
+            return problem
+        if now_ns - track.cur.at_ns <= self.timing.stale_periods * self.timing.period_ns:
+            return None
+        return self.plausibility.check_frame(message, now_ns, track.received)
 
     def _retract(self, key: tuple[type, int | None], reason: str) -> None:
         """A frame accepted on arrival failed a cross-check: fall back to the previous sample, count it rejected,

@@ -18,7 +18,9 @@ the genuine frame with the same counter is still accepted):
   ``dv / T`` outside the interval spanned by the two reported accelerations, widened by ``accel_margin`` --
   ``implausible_accel``. The interval is exact for both senders of the SIL: the leader reports the acceleration
   it held over the last period, a follower its instantaneous lagged acceleration, which is monotone over a period
-  in which its command is constant;
+  in which its command is constant. For a V2V sender (``LeaderState``, ``VehicleState``) reports further apart
+  (after a lost or rejected frame) are compared too, the interval widened by ``jerk_max * T / 4``; the node adds
+  one rule across rejected frames (``ControllerNode._across_rejected``, docs/faults.md);
 * a position that goes backwards or further than ``speed_max * T`` -- ``implausible_position``;
 * a leader radar whose gap change disagrees with the trapezoid of its range rates, or whose range rate changes
   faster than two cars can accelerate apart (``accel_max - accel_min``) -- ``implausible_radar_gap`` /
@@ -117,6 +119,10 @@ class PlausibilityLimits:
     gap_margin: float = 1.0  # m: radar gap vs positions and lengths
     range_rate_margin: float = 0.5  # m/s: V2V speed vs ego speed + radar range rate
     plan_margin: float = 0.05  # m/s^2: one 0.05 m/s^2 quantisation step of the plan signals
+    # m/s^3: a V2V sender's acceleration changes at most this fast. Across a gap of more than one period (after a lost
+    # or rejected frame) its mean acceleration may leave the span of the two reports by up to jerk_max * T / 4, the
+    # most a path with this jerk can put its mean outside the span of its ends
+    jerk_max: float = 30.0
     # s: how far an arrival time may be from the sample time it stands for (the SIL has none; frames of one CAN cycle
     # arrive within a few ms; raise it for a bus with more latency jitter)
     jitter_s: float = 0.01
@@ -142,13 +148,16 @@ class Sample:
 class Track:
     """The last two accepted samples of one message, and whether the newest was cross-checked yet."""
 
-    __slots__ = ("cur", "prev", "checked", "hold_until_ns")
+    __slots__ = ("cur", "prev", "checked", "hold_until_ns", "received", "received_failed")
 
     def __init__(self) -> None:
         self.cur: Sample | None = None
         self.prev: Sample | None = None
         self.checked = True
         self.hold_until_ns: int | None = None  # not trusted as fresh before this time (after a failed cross-check)
+        # V2V motion messages: the newest frame that arrived, accepted or not, and whether it failed its motion check
+        self.received: Sample | None = None
+        self.received_failed = False
 
     @property
     def message(self) -> object:
@@ -168,7 +177,11 @@ class Track:
         self.cur, self.prev = self.prev, None
         self.checked = True
         if hold_until_ns is not None:
-            self.hold_until_ns = max(hold_until_ns, self.hold_until_ns or hold_until_ns)
+            self.hold(hold_until_ns)
+
+    def hold(self, until_ns: int) -> None:
+        """Not fresh before ``until_ns``, whatever arrives (kept if already held longer)."""
+        self.hold_until_ns = max(until_ns, self.hold_until_ns or until_ns)
 
     def held(self, now_ns: int) -> bool:
         return self.hold_until_ns is not None and now_ns < self.hold_until_ns
@@ -212,8 +225,8 @@ class PlausibilityMonitor:
             return None
         T = None if last is None else max(at_ns - last.at_ns, 0) / 1e9
         if isinstance(message, (LeaderState, VehicleState, EgoSensors)):
-            return self._motion(message.speed, message.accel, T,
-                                None if last is None else last.message)  # type: ignore[arg-type]
+            return self._motion(message.speed, message.accel, T, None if last is None else last.message,  # type: ignore[arg-type]
+                                v2v=not isinstance(message, EgoSensors))
         if isinstance(message, (LeaderPosition, VehiclePosition)):
             if last is None or T is None:
                 return None
@@ -243,8 +256,8 @@ class PlausibilityMonitor:
             return None
         return None
 
-    def _motion(self, v: float, a: float, T: float | None, old: LeaderState | VehicleState | EgoSensors | None
-                ) -> str | None:
+    def _motion(self, v: float, a: float, T: float | None, old: LeaderState | VehicleState | EgoSensors | None,
+                v2v: bool = False) -> str | None:
         lim = self.limits
         if not 0.0 <= v <= lim.speed_max:
             return IMPLAUSIBLE_SPEED
@@ -258,10 +271,20 @@ class PlausibilityMonitor:
             return IMPLAUSIBLE_SPEED
         # Mean acceleration against the reported ones, only one period apart and moving at both ends: at rest the
         # measured acceleration is 0 by convention, whatever the actuator does.
-        if abs(T - self.period_s) <= lim.jitter_s and v > lim.speed_margin and old.speed > lim.speed_margin:
+        # A V2V sender's reports further apart (a frame lost or rejected in between) are compared too, the span
+        # widened by what its jerk allows over the gap: else a forgery rejected on one frame is compared on the next
+        # with nothing and accepted, so every other forged frame got through. The ego's own sensors are the trust
+        # anchor, checked one period apart only (a noisy sensor is caught there, not held stale by this check).
+        if v > lim.speed_margin and old.speed > lim.speed_margin:
+            if abs(T - self.period_s) <= lim.jitter_s:
+                widen = 0.0
+            elif v2v and T > self.period_s:
+                widen = 0.25 * lim.jerk_max * T
+            else:
+                return None
             mean = dv / T
-            lo = min(a, old.accel) - lim.accel_margin
-            hi = max(a, old.accel) + lim.accel_margin
+            lo = min(a, old.accel) - lim.accel_margin - widen
+            hi = max(a, old.accel) + lim.accel_margin + widen
             if not lo <= mean <= hi:
                 return IMPLAUSIBLE_ACCEL
         return None

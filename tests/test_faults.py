@@ -457,6 +457,28 @@ def test_a_spoofed_leader_frame_with_valid_e2e_leaves_every_command_unchanged(bu
     assert all(n.stats.rejected == {} for n in clean_nodes)
 
 
+def test_reports_further_apart_than_a_period_are_checked_within_what_the_jerk_allows():
+    """After a lost or rejected frame, a V2V sender's mean acceleration over the gap T may leave the span of its two
+    reports by at most jerk_max * T / 4 (+ the margin); before, such a pair was not checked at all, so a forged
+    -9 m/s^2 from a cruising car passed on every other frame. The ego's own sensors keep the one-period check."""
+    from sdhl_runtime.plausibility import PlausibilityMonitor, Sample
+
+    lim = PlausibilityLimits()
+    mon = PlausibilityMonitor(1, lim, PERIOD, 4.5, -5.0, 3.0)
+    old = Sample(LeaderState(17.0, -9.0), 0, 0)
+    cruising = LeaderState(17.0, -9.0)  # -9 reported twice, the speed unchanged
+    assert mon.check_frame(cruising, 2 * PERIOD, old) == "implausible_accel"
+    assert mon.check_frame(cruising, 10 * PERIOD, old) == "implausible_accel"  # 1 s: 7.5 m/s^2 of allowance
+    widen = 0.25 * lim.jerk_max * 1.2  # 1.2 s: 9 m/s^2, enough to pass it (the node's own rule takes over there)
+    assert -9.0 + lim.accel_margin + widen > 0.0
+    assert mon.check_frame(cruising, 12 * PERIOD, old) is None
+    # a genuine brake onset across a lost frame: 0 then -8 reported, the speed down by 0.8 over the two periods
+    assert mon.check_frame(LeaderState(16.2, -8.0), 2 * PERIOD, Sample(LeaderState(17.0, 0.0), 0, 0)) is None
+    # the ego's sensors: no check across a gap (a noisy sensor is caught one period apart, not held stale)
+    assert mon.check_frame(EgoSensors(1, 17.0, -9.0, 15.0), 2 * PERIOD, Sample(EgoSensors(1, 17.0, -9.0, 15.0), 0, 0)) \
+        is None
+
+
 def test_a_rejected_spoof_costs_what_a_loss_costs_and_moves_no_car(build_dir):
     """LeaderState replaced by a valid-E2E spoof (+3 m/s) from 15 to 25 s: up to the end of the attack every
     command of every follower is identical to the run in which those frames were merely lost."""

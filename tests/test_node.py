@@ -30,6 +30,7 @@ from sdhl_runtime.fallback import Applied, JerkLimit
 from sdhl_runtime.node import NodeTiming
 from sdhl_runtime.runner import RealtimeRunner
 from sdhl_runtime.solver import Controller
+from sdhl_runtime.plausibility import PlausibilityLimits
 from sdhl_runtime.safety import SafetyParams
 
 from _seams import ManualClock, ScriptedController
@@ -736,41 +737,61 @@ def test_a_predecessor_braking_beyond_the_comfort_bound_is_matched_while_the_fol
     assert _brake_behind(hard, -10.0) == [hard.safety.params.a_emergency] * 3
 
 
-def test_a_forged_v2v_brake_from_a_cruising_predecessor_is_not_matched(build_dir):
-    """A V2V frame that passes E2E but lies (-9 m/s^2 from a predecessor the radar sees cruising) is matched only as
-    far as the radar confirms it, so the layer does not brake at the emergency capacity on it (it did: -9 on every
-    step the forgery lasted, since the plausibility check rejects only every other frame). Normal control may
-    still brake within the comfort bounds on it (docs/safety.md, "What it trusts"). A genuine -8 brake, which the
-    radar sees within the same period, is still matched from its first step."""
-    def run(match_tolerance: float | None = None) -> tuple[list[float], ControllerNode]:
-        kw = {} if match_tolerance is None else {"match_tolerance": match_tolerance}
-        node = ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
-            SdhlConfig(), dt=0.1, sensor_step=0.01, **kw))
-        node.lag_tracker.verified = True
-        p = Platoon(2)
-        e = p.enc
-        for n in range(20):
-            feed(node, p.all(), n * PERIOD)
-            node.tick(n * PERIOD)
-        sent = []
-        for n in range(20, 40):  # 2 s of forged frames: speed and position consistent, the acceleration -9
-            frames = p.leader() + [e.encode(VehicleState(1, p.v, -9.0)), e.encode(VehiclePosition(1, 980.5)),
-                                   e.encode(VehiclePlan(1, (0.0, 0.0)))] + p.ego()
-            feed(node, frames, n * PERIOD)
-            sent.append(outputs(node.tick(n * PERIOD))[AccelCommand].accel)
-        return sent, node
+def _forged_brake(build_dir, plausible: bool = True, **safety: float) -> tuple[list[float], list[int], ControllerNode]:
+    """Follower 2 in the steady platoon, then 2 s of frames from a predecessor that reports -9 m/s^2 while its speed
+    and position stay those of a cruising car (valid E2E), then 1 s of the genuine ones. The commands and modes of
+    the forged and the genuine steps."""
+    node = ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
+        SdhlConfig(), dt=0.1, sensor_step=0.01, **safety),
+        plausibility=None if plausible else PlausibilityLimits(enabled=False))
+    node.lag_tracker.verified = True
+    p = Platoon(2)
+    e = p.enc
+    for n in range(20):
+        feed(node, p.all(), n * PERIOD)
+        node.tick(n * PERIOD)
+    sent, modes = [], []
+    for n in range(20, 50):
+        forged = n < 40
+        frames = p.leader() + ([e.encode(VehicleState(1, p.v, -9.0)), e.encode(VehiclePosition(1, 980.5)),
+                                e.encode(VehiclePlan(1, (0.0, 0.0)))] if forged else p.predecessor()) + p.ego()
+        feed(node, frames, n * PERIOD)
+        cmd = outputs(node.tick(n * PERIOD))[AccelCommand]
+        sent.append(cmd.accel)
+        modes.append(cmd.mode)
+    return sent, modes, node
 
-    sent, node = run()
-    assert node.stats.rejected.get("implausible_accel", 0) > 0  # caught, but only on every other frame
+
+def test_a_forged_v2v_brake_is_matched_only_as_far_as_the_radar_confirms_it(build_dir):
+    """The match rule alone (plausibility off, so every forged frame reaches it): a V2V -9 from a predecessor the
+    radar sees cruising is not followed at the capacity; with an unbounded tolerance (the V2V-only rule of before)
+    it is, on every forged step. A genuine -8 brake, which the radar sees within the same period, is still matched
+    from its first step (docs/safety.md, "What it trusts")."""
+    sent, _, node = _forged_brake(build_dir, plausible=False)
     assert min(sent) >= node.config.vehicle.a_min and node.stats.safety_reasons["match"] == 0
     assert node.stats.safety_emergency == 0
-    # an unbounded tolerance is the V2V-only rule: it brakes at the capacity for the whole forgery
-    blind, blind_node = run(match_tolerance=1e9)
-    assert blind == [blind_node.safety.params.a_emergency] * 20 and blind_node.stats.safety_reasons["match"] == 20
+    blind, _, blind_node = _forged_brake(build_dir, plausible=False, match_tolerance=1e9)
+    assert blind[:20] == [blind_node.safety.params.a_emergency] * 20
+    assert blind_node.stats.safety_reasons["match"] == 20
     genuine = ControllerNode(follower_index=2, build_dir=build_dir, safety=SafetyParams.from_config(
         SdhlConfig(), dt=0.1, sensor_step=0.01))
     genuine.lag_tracker.verified = True
     assert _brake_behind(genuine, -8.0) == [-8.0, -8.0, -8.0] and genuine.stats.safety_reasons["match"] == 3
+
+
+def test_a_forged_v2v_brake_is_caught_on_every_frame_and_the_node_leaves_sdhl(build_dir):
+    """With the plausibility checks: the first forged frame passes (a brake may start within a period), every later
+    one fails (compared with the last accepted report across the rejected ones too, the span widened by the jerk
+    the gap allows, and against the forger's previous frame), so the predecessor's state ages as if lost: ACC from
+    the fourth forged step, as after a loss, to the end of the forgery, and SDHL again with the first genuine
+    frame. Before, every other forged frame passed, and the node stayed in SDHL on them."""
+    sent, modes, node = _forged_brake(build_dir)
+    # all forged frames but the first fail: those whose gap to the last accepted one is 1.1 s or more, which the
+    # jerk allowance would pass, must agree with the forger's previous (rejected) frame too; the genuine frames
+    # that follow agree with it, since a brake that ends within a period is possible
+    assert node.stats.rejected == {"implausible_accel": 19}
+    assert set(modes[:3]) == {Mode.SDHL} and set(modes[3:20]) == {Mode.ACC} and set(modes[20:]) == {Mode.SDHL}
+    assert min(sent) >= node.config.vehicle.a_min and node.stats.safety_emergency == 0
 
 
 def test_steady_following_identifies_nothing_and_keeps_the_model_lag(build_dir):
