@@ -93,6 +93,14 @@ class WindowSlope:
         self._samples.append((t, x))
 
     @property
+    def last_rate(self) -> float | None:
+        """The slope between the two newest samples (the mean rate over the last period), None before two."""
+        if len(self._samples) < 2:
+            return None
+        (t0, x0), (t1, x1) = self._samples[-2], self._samples[-1]
+        return (x1 - x0) / (t1 - t0)
+
+    @property
     def value(self) -> float | None:
         if len(self._samples) < self.n:
             return None

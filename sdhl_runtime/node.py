@@ -231,8 +231,6 @@ class ControllerNode:
         # the predecessor's braking from the radar alone (the slope of ego speed + range rate over two periods), for
         # the safety layer's unverified-lag rule when its V2V acceleration is missing (docs/safety.md)
         self.pred_slope = WindowSlope(window_s=2.0 * period_s, period_s=period_s, max_gap_s=1.5 * period_s)
-        # its mean acceleration over the last period, by the radar: how far a V2V hard brake is confirmed
-        self.pred_rate = WindowSlope(window_s=period_s, period_s=period_s, max_gap_s=1.5 * period_s)
         # the background HV's acceleration (the step's IN_A_HV): the slope of its speed, the leader's broadcast
         # speed plus its radar range rate, over the last driver_model.HV_ACCEL_WINDOW_S
         self.hv = WindowSlope(period_s=period_s, max_gap_s=(self.timing.stale_periods + 0.5) * period_s)
@@ -307,7 +305,7 @@ class ControllerNode:
         problem = self.plausibility.check_frame(message, now_ns, track.cur)
         if isinstance(message, (LeaderState, VehicleState)):
             problem = self._across_rejected(track, message, now_ns, problem)
-            track.received, track.received_failed = Sample(message, now_ns, decoded.counter), problem is not None
+            track.failed = None if problem is None else Sample(message, now_ns, decoded.counter)
         if problem is None:
             problem = self.monitor.check(decoded.frame_id, decoded.counter)
         if problem is not None:
@@ -330,11 +328,11 @@ class ControllerNode:
         again and bring the node back to SDHL on it. A single bad frame (a glitch) is not held against the next
         one: that is compared with the accepted frame two periods back, tightly enough. Gaps without a failure
         (lost frames) and a genuine sender next to an injected forgery or a replay are checked as before."""
-        if problem is not None or not track.received_failed or track.received is None or track.cur is None:
+        if problem is not None or track.failed is None or track.cur is None:
             return problem
         if now_ns - track.cur.at_ns <= self.timing.stale_periods * self.timing.period_ns:
             return None
-        return self.plausibility.check_frame(message, now_ns, track.received)
+        return self.plausibility.check_frame(message, now_ns, track.failed)
 
     def _retract(self, key: tuple[type, int | None], reason: str) -> None:
         """A frame accepted on arrival failed a cross-check: fall back to the previous sample, count it rejected,
@@ -623,7 +621,7 @@ class ControllerNode:
         only certifies with a slower lag, it never brakes harder than that certificate needs."""
         if not math.isfinite(a_pred):
             return braking
-        rate = self.pred_rate.value
+        rate = self.pred_slope.last_rate  # the predecessor's mean acceleration over the last period, by the radar
         assert self.safety is not None
         return math.nan if rate is None else max(a_pred, rate - self.safety.params.match_tolerance)
 
@@ -652,7 +650,6 @@ class ControllerNode:
         self._lead_sample = cur
         self.lead.update(cur.at_ns / 1e9, cur.message.radar_range_rate, ego.accel)  # type: ignore[attr-defined]
         self.pred_slope.update(cur.at_ns / 1e9, ego.speed + cur.message.radar_range_rate)  # type: ignore[attr-defined]
-        self.pred_rate.update(cur.at_ns / 1e9, ego.speed + cur.message.radar_range_rate)  # type: ignore[attr-defined]
 
     @property
     def applied(self) -> Applied:

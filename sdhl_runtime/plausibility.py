@@ -148,16 +148,14 @@ class Sample:
 class Track:
     """The last two accepted samples of one message, and whether the newest was cross-checked yet."""
 
-    __slots__ = ("cur", "prev", "checked", "hold_until_ns", "received", "received_failed")
+    __slots__ = ("cur", "prev", "checked", "hold_until_ns", "failed")
 
     def __init__(self) -> None:
         self.cur: Sample | None = None
         self.prev: Sample | None = None
         self.checked = True
         self.hold_until_ns: int | None = None  # not trusted as fresh before this time (after a failed cross-check)
-        # V2V motion messages: the newest frame that arrived, accepted or not, and whether it failed its motion check
-        self.received: Sample | None = None
-        self.received_failed = False
+        self.failed: Sample | None = None  # V2V motion messages: the newest frame, if it failed its motion check
 
     @property
     def message(self) -> object:
@@ -177,11 +175,7 @@ class Track:
         self.cur, self.prev = self.prev, None
         self.checked = True
         if hold_until_ns is not None:
-            self.hold(hold_until_ns)
-
-    def hold(self, until_ns: int) -> None:
-        """Not fresh before ``until_ns``, whatever arrives (kept if already held longer)."""
-        self.hold_until_ns = max(until_ns, self.hold_until_ns or until_ns)
+            self.hold_until_ns = max(hold_until_ns, self.hold_until_ns or hold_until_ns)
 
     def held(self, now_ns: int) -> bool:
         return self.hold_until_ns is not None and now_ns < self.hold_until_ns

@@ -773,6 +773,8 @@ def test_the_nodes_hv_acceleration_is_the_calibrations_causal_acceleration() -> 
         est.update(i * DT + 7.0, float(x))
         got.append(np.nan if est.value is None else est.value)
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-9)
+    # last_rate (the safety layer's one-period confirmation of a V2V brake) is the difference of the last two samples
+    assert est.last_rate == pytest.approx((v[-1] - v[-2]) / DT, rel=1e-9)
     for bad in ((20.0 * DT + 7.0 + 0.5, 15.0), (21.0 * DT + 7.0 + 0.5, 25.0), (22.0 * DT + 7.0 + 0.5, math.nan)):
         est.update(*bad)
-        assert est.value is None
+        assert est.value is None and est.last_rate is None

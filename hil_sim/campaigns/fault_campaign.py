@@ -135,7 +135,7 @@ def summarize(results: list[dict[str, Any]], schedules: list[Any]) -> dict[str, 
             "exceptions": sum((r["exception"] is not None) + r["node_exceptions"] for r in runs),
             "partial_runs": sum(bool(r["partial"]) for r in runs),
             "rejected_frames": sum(sum(r["rejected_frames"].values()) for r in runs),
-            "emergency_steps": sum(r.get("emergency_steps", 0) for r in runs),
+            "emergency_steps": sum(r["emergency_steps"] for r in runs),
         })
     verdict: dict[str, Any] = {}
     for controller in sorted({r["controller"] for r in results}, key=lambda c: (c != "sdhl", c)):
