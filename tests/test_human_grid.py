@@ -69,7 +69,9 @@ def _one_line_exit_2(proc: subprocess.CompletedProcess, *fields: str) -> None:
 @pytest.mark.parametrize("pair, start", [(95, 0.0), (2, 600.0)])
 def test_the_leader_replays_the_recorded_follower_exactly(build_dir: Path, pair: int, start: float) -> None:
     """Speed, broadcast acceleration, radar gap and range rate of the leader equal the record sample by sample
-    (AstaZero pair 2 is the one whose gap drifted negative when the leader integrated its GNSS speed)."""
+    (AstaZero pair 2 is the one whose gap drifted negative when the leader integrated its GNSS speed), and the
+    settle leads into the record without a jump (NGSIM pair 95's first frames were rejected when the HV stepped
+    from the leader's speed to the front car's at the record's start)."""
     from hil_sim.world import BACKGROUND, LEADER
 
     need(NGSIM, ASTAZERO)
@@ -90,15 +92,60 @@ def test_the_leader_replays_the_recorded_follower_exactly(build_dir: Path, pair:
     np.testing.assert_allclose(v[hold:, BACKGROUND], w.v_front, atol=tol, rtol=0)
     np.testing.assert_allclose(v[hold:, BACKGROUND] - v[hold:, LEADER], np.array(w.v_front) - np.array(w.v_lead),
                                atol=2 * tol, rtol=0)
-    # the settle: both hold the leader's first recorded speed at the first recorded gap
-    np.testing.assert_allclose(gap[:hold, LEADER], w.gap[0], atol=tol, rtol=0)
+    # the settle: the leader holds its first recorded speed; the HV starts there and reaches the front car's first
+    # speed without a jump; the gap integrates the speed difference into the record's first gap
     np.testing.assert_allclose(v[:hold, LEADER], w.v_lead[0], atol=tol, rtol=0)
-    np.testing.assert_allclose(v[:hold, BACKGROUND], w.v_lead[0], atol=tol, rtol=0)
+    assert v[0, BACKGROUND] == pytest.approx(w.v_lead[0], abs=tol)
+    step = np.abs(np.diff(v[:hold + 1, BACKGROUND])).max()
+    assert step <= 1.5 * abs(w.v_front[0] - w.v_lead[0]) * w.dt / 0.5 + 2 * tol  # a ramp of >= 0.5 s, not a step
+    rate = v[:hold + 1, BACKGROUND] - v[:hold + 1, LEADER]
+    np.testing.assert_allclose(np.diff(gap[:hold + 1, LEADER]), 0.5 * (rate[1:] + rate[:-1]) * w.dt, atol=3 * tol)
+    # so every frame the leader sends is plausible, at the record's start too: no rejection, no step in ACC
+    m = rec["metrics"]
+    assert m["rejected_frames"] == {} and m["time_in_mode"]["ACC"] == [0.0, 0.0], (m["rejected_frames"],
+                                                                                  m["time_in_mode"])
     # the followers start at the desired gap at the leader's initial speed
     desired = SdhlConfig().vehicle.desired_gap
     assert gap[0, 2] == pytest.approx(desired, abs=tol) and gap[0, 3] == pytest.approx(desired, abs=tol)
     assert v[0, 2] == pytest.approx(w.v_lead[0], abs=tol) and v[0, 3] == pytest.approx(w.v_lead[0], abs=tol)
     assert rec["metrics"]["collisions"] == [0, 0]
+
+
+@pytest.mark.parametrize("v0, v1, g0", [(10.0, 12.0, 5.0), (10.0, 12.0, 0.6), (12.0, 9.0, 4.0), (0.0, 3.0, 2.0),
+                                          (8.0, 8.0, 20.0)])
+def test_the_lead_in_is_self_consistent_and_keeps_the_gap_positive(v0: float, v1: float, g0: float) -> None:
+    """Over the settle the HV goes from the leader's speed to the front car's first one along a ramp; the leader's
+    gap is the trapezoidal integral of the speed difference (as the world integrates the HV), ends at the
+    recorded gap, and stays >= half of it when the HV pulls away (a short first gap cuts the ramp)."""
+    from hil_sim.replay import LEAD_IN_S, HumanWindow
+
+    dt = 0.1
+    w = HumanWindow(pair=1, start=0.0, dt=dt, source="synthetic", v_front=(v1, v1), v_lead=(v0, v0),
+                    a_lead=(0.0, 0.0), gap=(g0, g0 + (v1 - v0) * dt))
+    speeds, gaps = w.lead_in(SETTLE)
+    hold = round(SETTLE / dt)
+    assert len(speeds) == len(gaps) == hold + 1
+    assert speeds[0] == v0 and speeds[-1] == pytest.approx(v1, abs=1e-12) and gaps[-1] == g0
+    assert all(min(v0, v1) - 1e-12 <= s <= max(v0, v1) + 1e-12 for s in speeds)  # monotone, no overshoot
+    # independent: integrate forward from the settle's start and land on the record's first gap
+    x_hv = np.concatenate(([0.0], np.cumsum(0.5 * (np.array(speeds[1:]) + np.array(speeds[:-1])) * dt)))
+    x_lead = v0 * dt * np.arange(hold + 1)
+    np.testing.assert_allclose(gaps[0] + x_hv - x_lead, gaps, atol=1e-9)
+    assert min(gaps) >= g0 / 2 - 1e-9
+    moving = [k for k in range(hold) if speeds[k + 1] != speeds[k]]
+    if v1 != v0:
+        ramp = (moving[-1] - moving[0] + 1) * dt
+        expected = min(LEAD_IN_S, g0 / (v1 - v0)) if v1 > v0 else LEAD_IN_S
+        assert ramp == pytest.approx(expected, abs=dt + 1e-9)
+        assert moving[-1] == hold - 1  # the ramp ends on the record's first sample
+    else:
+        assert moving == [] and gaps == [g0] * (hold + 1)
+    # the world's inputs: the settle then the record, one sample per step
+    bg = w.background_speeds(SETTLE)
+    v, a, g = w.leader_samples(SETTLE, hold + 2)
+    assert bg[:hold + 1] == speeds and bg[hold + 1] == v1
+    assert v == [v0] * (hold + 2) and a == [0.0] * (hold + 2) and g[:hold + 1] == gaps
+    assert w.initial_gap(SETTLE) == gaps[0]
 
 
 def test_windows_cut_long_records_and_join_a_short_tail() -> None:

@@ -59,6 +59,7 @@ from .run_metrics import (
 )
 from .run_metrics import finite_number as _num
 from .eval_stats import mean_ci, paired_difference, pooled_relative_change
+from .replay import LEAD_IN_VERSION
 from ..traffic.metrics import PREDICTION_HORIZON_S, binned_scores, gaussian_scores, gaussian_terms
 from ..traffic.profiles import DEFAULT_SETTLE, PAPER_GRID, PiecewiseAccelProfile, ReplayProfile, Scenario
 
@@ -163,6 +164,7 @@ class Cell:
             h = self.human
             out["record_sha"] = hashlib.sha256(json.dumps([h.v_front, h.v_lead, h.a_lead, h.gap, h.dt]).encode()
                                                ).hexdigest()[:16]
+            out["lead_in"] = LEAD_IN_VERSION
         return out
 
 
@@ -546,7 +548,7 @@ def execute_run(spec: RunSpec, settings: Settings) -> dict[str, Any]:
     sil_kwargs: dict[str, Any] = {"safety": settings.safety,
                                   "world_hook": _recorded_leader_hook(cell, settings.settle) if human else None}
     if human:  # the world places the followers from the leader: start it at the first recorded gap
-        sil_kwargs["leader_gap"] = cell.human.gap[0]
+        sil_kwargs["leader_gap"] = cell.human.initial_gap(settings.settle)
     if hasattr(cell, "sil_extras"):  # hil_sim.hard: the scenario's layer, leader, faults, cut-in car, plant lag
         sil_kwargs.update(cell.sil_extras(spec.seed, settings.settle, duration, settings.config))
     options = SilOptions(profile=profile, n_followers=settings.n_followers, controller=spec.controller,

@@ -6,8 +6,11 @@ so a record that starts at standstill, where the model's equilibrium gap is zero
 
 The human grid (``sdhl evaluate --grid human``, :class:`HumanWindow`) turns it around: the pair's recorded
 *follower* is the platoon leader, replayed exactly (:meth:`hil_sim.world.World.use_recorded_leader`), and the
-recorded *leader* is the background HV. Over the settle before the record both hold the leader's first recorded
-speed at the first recorded gap, and the automated followers start at the desired gap at that speed.
+recorded *leader* is the background HV. Over the settle before the record the leader holds its first recorded
+speed, and the automated followers start at the desired gap at that speed. The background HV starts at that speed
+too and, over the settle's last seconds, moves smoothly to the front car's first recorded speed, with the leader's
+gap following from both motions so that it is the first recorded gap when the record starts (:meth:`HumanWindow.
+lead_in`): every frame the leader sends over the settle and into the record is then self-consistent.
 """
 
 from __future__ import annotations
@@ -47,6 +50,11 @@ def replay_profile(paths: Sequence[str | Path], pair_id: int, duration: float | 
 
 DEFAULT_HUMAN_WINDOW = 300.0  # s: a longer record is cut into windows of this length
 MIN_HUMAN_WINDOW = 30.0  # s: a shorter tail is merged into the window before it
+LEAD_IN_S = 5.0  # s: the settle's last seconds, over which the background HV moves to the front car's speed
+# The lead-in's version, in the human cells' fingerprints: 1 is HumanWindow.lead_in. Before it (no version), the
+# background HV held the leader's speed over the settle and stepped to the front car's at the record's start, and
+# the leader's frames there failed the followers' plausibility check (3-4 steps of ACC in 44 of 153 windows).
+LEAD_IN_VERSION = 1
 
 
 @dataclass(frozen=True)
@@ -81,18 +89,47 @@ class HumanWindow:
     def settle_steps(self, settle: float) -> int:
         return round(settle / self.dt)
 
+    def lead_in(self, settle: float) -> tuple[list[float], list[float]]:
+        """The background HV's speed and the leader's radar gap over the settle: ``settle_steps + 1`` samples each,
+        the last one the record's first (front car's speed, recorded gap).
+
+        The leader holds its first recorded speed ``v0``. The HV starts at ``v0`` and, over the last
+        :data:`LEAD_IN_S` seconds, moves to the front car's first speed ``v1`` along a smoothstep. The gap is
+        what the two motions make of it (trapezoids of the HV's speed, as the world integrates it, against the
+        leader's ``v0 dt``), counted back from the recorded gap ``g0``. It changes by ``(v1 - v0) * ramp / 2`` in
+        all; when the HV is the faster one the ramp is cut to ``g0 / (v1 - v0)``, so the gap stays >= ``g0 / 2``.
+        """
+        hold = self.settle_steps(settle)
+        v0, v1, g0, dt = self.v_lead[0], self.v_front[0], self.gap[0], self.dt
+        dv = v1 - v0
+        ramp = min(LEAD_IN_S, hold * dt)
+        if dv > 0.0:
+            ramp = min(ramp, g0 / dv)
+        m = min(max(int(ramp / dt + 1e-9), 1), hold)
+        speeds = [v0] * (hold + 1)
+        for k in range(hold - m + 1, hold + 1):
+            x = (k - hold + m) / m
+            speeds[k] = v0 + dv * x * x * (3.0 - 2.0 * x)
+        gaps = [g0] * (hold + 1)
+        for k in range(hold - 1, -1, -1):
+            gaps[k] = gaps[k + 1] - (0.5 * (speeds[k] + speeds[k + 1]) - v0) * dt
+        return speeds, gaps
+
+    def initial_gap(self, settle: float) -> float:
+        """The leader's radar gap at the start of the settle (where the world places the platoon)."""
+        return self.lead_in(settle)[1][0]
+
     def background_speeds(self, settle: float) -> list[float]:
-        """The background HV's speed per step: the leader's first recorded speed over the settle, then the
-        recorded front car (one step jumps from one to the other at the start of the record)."""
-        return [self.v_lead[0]] * self.settle_steps(settle) + list(self.v_front)
+        """The background HV's speed per step: the settle's lead-in (:meth:`lead_in`), then the recorded front car."""
+        return self.lead_in(settle)[0][:-1] + list(self.v_front)
 
     def leader_samples(self, settle: float, n_rows: int) -> tuple[list[float], list[float], list[float]]:
         """Speed, broadcast acceleration and radar gap of the platoon leader per world step (``n_rows`` of them):
-        over the settle the first recorded speed at the first recorded gap with acceleration 0, then the record."""
+        over the settle the first recorded speed with acceleration 0 at the lead-in's gaps, then the record."""
         hold = self.settle_steps(settle)
         v = [self.v_lead[0]] * hold + list(self.v_lead)
         a = [0.0] * hold + list(self.a_lead)
-        g = [self.gap[0]] * hold + list(self.gap)
+        g = self.lead_in(settle)[1][:-1] + list(self.gap)
         if n_rows > len(v):
             raise ConfigError("--duration", f"pair {self.pair}: {n_rows} steps asked, the window has {len(v)}")
         return v[:n_rows], a[:n_rows], g[:n_rows]
