@@ -11,10 +11,10 @@ from __future__ import annotations
 import ctypes
 import json
 import math
-from dataclasses import dataclass
+import struct
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from .config import DRIVER_SCHEMA, SdhlConfig, driver_from_mapping, spec_hash
 from .adapt import AdaptOptions, OnlineEstimator
@@ -47,9 +47,12 @@ TREE_FIELDS = ("parent", "depth", "prob", "a_leader", "a_pred", "v_leader", "rad
 _DP = ctypes.POINTER(ctypes.c_double)
 
 
-@dataclass(frozen=True, slots=True)
-class StepResult:
-    """One control step. ``u0`` is always inside ``[a_min, a_max]``; ``status`` is ``"ok"`` or says why not."""
+class StepResult(NamedTuple):
+    """One control step. ``u0`` is always inside ``[a_min, a_max]``; ``status`` is ``"ok"`` or says why not.
+
+    Immutable. A named tuple, not a frozen dataclass: it is built on every step, and a frozen dataclass's
+    ``__init__`` took 2.2 µs of the step's Python side against 0.4 µs (docs/performance.md). ``_replace`` makes a
+    changed copy."""
 
     u0: float
     U: tuple[float, ...]
@@ -74,25 +77,22 @@ class StepResult:
         return self.status == "ok"
 
 
+# The measured head of the input vector, IN_FOLLOWER .. IN_NPLAN (contiguous), written with one pack_into: 13
+# ctypes item stores cost about as much again (docs/performance.md, "The Python side of the step").
+_IN_HEAD = struct.Struct(f"={IN_NPLAN + 1}d")
+assert (IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_A_HV, IN_VP, IN_AP, IN_GAP_P,
+        IN_NPLAN) == tuple(range(IN_NPLAN + 1))
+_INFO = struct.Struct(f"={INFO_LEN}d")
+
+
 def write_input(buf: Any, s: ControllerInput, horizon: int) -> None:
     """Fill the measured part of the compiled step's input vector (``IN_*`` layout, ``IN_PLAN + horizon``
     doubles) from ``s``; plan entries beyond the predecessor's plan keep their old values (the step reads only
     ``n_plan`` of them). The leader model's block (``write_driver``) is left as it is."""
-    buf[IN_FOLLOWER] = s.follower_index
-    buf[IN_V] = s.v
-    buf[IN_A] = s.a
-    buf[IN_VL] = s.v_leader
-    buf[IN_AL] = s.a_leader
-    buf[IN_GAP_L] = s.gap_to_leader
-    buf[IN_RADAR_GAP] = s.leader_radar_gap
-    buf[IN_RANGE_RATE] = s.leader_range_rate
-    buf[IN_A_HV] = s.hv_accel
-    buf[IN_VP] = s.v_pred
-    buf[IN_AP] = s.a_pred
-    buf[IN_GAP_P] = s.gap_pred
     plan = s.pred_plan
     n_plan = min(len(plan), horizon)
-    buf[IN_NPLAN] = n_plan
+    _IN_HEAD.pack_into(buf, 0, s.follower_index, s.v, s.a, s.v_leader, s.a_leader, s.gap_to_leader,
+                       s.leader_radar_gap, s.leader_range_rate, s.hv_accel, s.v_pred, s.a_pred, s.gap_pred, n_plan)
     if n_plan:
         buf[IN_PLAN:IN_PLAN + n_plan] = plan[:n_plan]
 
@@ -171,6 +171,7 @@ class Controller:
                               f"configuration says {driver_vector(self.config.driver)}; "
                               f"{_regen_hint(self.config, self.build_dir)}")
         self._U = (ctypes.c_double * self.horizon)()
+        self._u_struct = struct.Struct(f"={self.horizon}d")
         if int(fn["info_len"]()) != INFO_LEN:
             raise SolverError(f"{lib_path} has an info vector of {int(fn['info_len']())} entries, this runtime "
                               f"reads {INFO_LEN}; {_regen_hint(self.config, self.build_dir)}")
@@ -212,12 +213,12 @@ class Controller:
             self.estimator.update(self._info_valid)
         code = self._step(*self._args)
         self._info_valid = code != _ST_BAD_INPUT  # (a refused input leaves the info's prediction as it was)
-        info = self._info
-        u = self._U[:]
+        info = _INFO.unpack_from(self._info)
+        u = self._u_struct.unpack_from(self._U)
         if code != 0 or not math.isfinite(u[0]):
             reason = "non_finite" if code == 0 else STATUS_NAMES.get(code, f"code_{code}")
             return self._fallback_result(s, reason, info)
-        return StepResult(u[0], tuple(u), info[INFO_OBJECTIVE], "ok", int(info[INFO_ITERS]), int(info[INFO_NODES]),
+        return StepResult(u[0], u, info[INFO_OBJECTIVE], "ok", int(info[INFO_ITERS]), int(info[INFO_NODES]),
                           int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE], info[INFO_T_CONDENSE],
                           info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]), info[INFO_KKT],
                           SOLVER_NAMES[int(info[INFO_SOLVER])], tuple(info[INFO_PRED_V:INFO_PRED_SD_GAP + 1]))

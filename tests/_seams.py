@@ -3,7 +3,6 @@ makes a step slow (on that clock) or failed. Nothing of the runtime is patched: 
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 from sdhl_runtime.solver import Controller, StepResult
@@ -53,7 +52,7 @@ class ScriptedController:
         if self.clock is not None:
             self.clock.advance(self.solve_ns)
         result = self.inner.step(s)
-        return dataclasses.replace(result, status="fallback:numerical") if self.fail else result
+        return result._replace(status="fallback:numerical") if self.fail else result
 
     def tree(self) -> dict[str, list[float]]:
         return self.inner.tree()

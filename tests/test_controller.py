@@ -224,6 +224,30 @@ def test_follower_two_uses_fresh_plan_then_holds_last(sdhl):
     assert set(sdhl.tree()["a_pred"][1:]) == {0.5}
 
 
+def test_input_vector_has_every_field_in_its_slot_and_the_result_is_immutable(sdhl):
+    """write_input packs the measured head in one struct: read back slot by slot against the named indices; a
+    shorter plan leaves the rest of the previous one in place (the step reads only n_plan). The result cannot be
+    changed after the step (the node checks the command it got, not a copy)."""
+    from sdhl_runtime import solver as S
+
+    buf = (S.ctypes.c_double * (S.IN_PLAN + 10))()
+    s = ControllerInput(2, 17.5, -0.25, 18.0, 0.5, 31.25, 29.5, 0.75, 16.5, -1.5, 14.25, (-1.0, -2.0, -3.0),
+                        hv_accel=0.125)
+    S.write_input(buf, s, 10)
+    expected = {S.IN_FOLLOWER: 2, S.IN_V: 17.5, S.IN_A: -0.25, S.IN_VL: 18.0, S.IN_AL: 0.5, S.IN_GAP_L: 31.25,
+                S.IN_RADAR_GAP: 29.5, S.IN_RANGE_RATE: 0.75, S.IN_A_HV: 0.125, S.IN_VP: 16.5, S.IN_AP: -1.5,
+                S.IN_GAP_P: 14.25, S.IN_NPLAN: 3, S.IN_PLAN: -1.0, S.IN_PLAN + 1: -2.0, S.IN_PLAN + 2: -3.0}
+    assert {i: buf[i] for i in expected} == expected
+    S.write_input(buf, dataclasses.replace(s, pred_plan=(-4.0,)), 10)
+    assert (buf[S.IN_NPLAN], buf[S.IN_PLAN], buf[S.IN_PLAN + 1]) == (1, -4.0, -2.0)
+    S.write_input(buf, dataclasses.replace(s, pred_plan=tuple(range(12))), 10)  # cut to the horizon
+    assert buf[S.IN_NPLAN] == 10 and list(buf[S.IN_PLAN:S.IN_PLAN + 10]) == list(range(10))
+    r = sdhl.step(STATES[0])
+    with pytest.raises(AttributeError):
+        r.u0 = 99.0  # type: ignore[misc]
+    assert r._replace(status="x").u0 == r.u0 and r.status == "ok"
+
+
 @given(
     v=st.floats(0, 60), a=st.floats(-15, 15), dv=st.floats(-20, 20), gap=st.floats(0, 300),
     s=st.floats(0, 300), rr=st.floats(-40, 40), a_l=st.floats(-15, 15),

@@ -7,7 +7,6 @@ minutes. The full corpus (>= 10^6 states) runs only when selected: ``pytest -m c
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import re
 
@@ -124,18 +123,13 @@ def test_both_followers_and_every_source_in_the_subsets(checked: dict, sample: C
 
 
 def test_kkt_residual_and_solver_are_reported_and_small(checked: dict):
-    has_kkt = "kkt_residual" in {f.name for f in dataclasses.fields(StepResult)}
-    has_solver = "solver" in {f.name for f in dataclasses.fields(StepResult)}
-    if not (has_kkt or has_solver):
-        pytest.skip("StepResult has neither kkt_residual nor solver yet (the reworked QP is not in)")
+    assert {"kkt_residual", "solver"} <= set(StepResult._fields)
     for entry in checked["solvers"]:
-        if has_kkt:
-            k = entry["kkt_residual"]
-            assert k["reported"], entry["solver"]
-            assert k["over_tol"] == 0, (entry["solver"], k, _failures_message(entry))
-        if has_solver:
-            assert entry["backup_solver"]["reported"], entry["solver"]
-            assert entry["backup_solver"]["uses"] is not None
+        k = entry["kkt_residual"]
+        assert k["reported"], entry["solver"]
+        assert k["over_tol"] == 0, (entry["solver"], k, _failures_message(entry))
+        assert entry["backup_solver"]["reported"], entry["solver"]
+        assert entry["backup_solver"]["uses"] is not None
 
 
 def test_sample_matches_clarabel(checked: dict):
@@ -168,7 +162,7 @@ def test_checker_reports_failures_with_reproducible_states(sample: Corpus, tmp_p
         def step(self, s):
             r = real.step(s)
             if 12.95 <= s.gap_pred <= 13.05:
-                return dataclasses.replace(r, status="fallback:max_iter")
+                return r._replace(status="fallback:max_iter")
             return r
 
     idx = stratified(sample, 3_000)
@@ -204,7 +198,7 @@ def test_reference_check_catches_a_wrong_solution(sample: Corpus):
         def step(self, s):
             r = real.step(s)
             u = tuple(min(max(x - 1e-4, -5.0), 3.0) for x in r.U)
-            return dataclasses.replace(r, u0=u[0], U=u)
+            return r._replace(u0=u[0], U=u)
 
     idx = stratified(sample, 40)
     run = run_solver(sample, idx, SdhlConfig(), TEST_BUILD, progress=False, controller=Off())

@@ -797,7 +797,7 @@ def _nonfinite(result: StepResult, where: str) -> StepResult:
     hi = 1 if where == "u0" else len(U)
     for j in range(lo, hi):
         U[j] = math.nan
-    return dataclasses.replace(result, u0=U[0], U=tuple(U), status="ok")
+    return result._replace(u0=U[0], U=tuple(U), status="ok")
 
 
 class FaultyController:
