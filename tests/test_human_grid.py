@@ -146,6 +146,15 @@ def test_the_lead_in_is_self_consistent_and_keeps_the_gap_positive(v0: float, v1
     assert bg[:hold + 1] == speeds and bg[hold + 1] == v1
     assert v == [v0] * (hold + 2) and a == [0.0] * (hold + 2) and g[:hold + 1] == gaps
     assert w.initial_gap(SETTLE) == gaps[0]
+    assert w.lead_in(0.0) == ([v1], [g0]) and w.background_speeds(0.0) == [v1, v1]  # no settle: the record
+
+
+def test_a_window_start_no_lead_in_can_reach_is_a_one_line_error(tmp_path: Path) -> None:
+    """A front car 12 m/s faster at a 0.5 m gap: even a one-step ramp would need a negative gap before it."""
+    rows = [f"7,{k / 10:.1f},{20.0 + 0.0 * k:.2f},0.0,8.00,0.0,{0.5 + 1.2 * k:.2f}" for k in range(400)]
+    bad = _csv(tmp_path, rows)
+    _one_line_exit_2(run_cli("--grid", "human", "--data", str(bad), "--out", str(tmp_path / "o")),
+                     "pair 7", "faster at a gap of 0.5 m")
 
 
 def test_windows_cut_long_records_and_join_a_short_tail() -> None:

@@ -110,6 +110,7 @@ class HumanWindow:
         for k in range(hold - m + 1, hold + 1):
             x = (k - hold + m) / m
             speeds[k] = v0 + dv * x * x * (3.0 - 2.0 * x)
+        speeds[hold] = v1  # also without a settle
         gaps = [g0] * (hold + 1)
         for k in range(hold - 1, -1, -1):
             gaps[k] = gaps[k + 1] - (0.5 * (speeds[k] + speeds[k + 1]) - v0) * dt
@@ -153,6 +154,12 @@ def human_windows(pairs: Sequence[Pair], window: float = DEFAULT_HUMAN_WINDOW,
         starts = list(range(0, max(n - 1, 1), per))
         if len(starts) > 1 and (n - 1 - starts[-1]) * p.dt < min_window:
             starts.pop()
+        for i0 in starts:  # the lead-in's shortest ramp (one step) must keep the gap before the record > 0
+            dv = p.v_leader[i0] - p.v_follower[i0]
+            if dv * p.dt / 2.0 >= p.gap[i0]:
+                raise ConfigError(f"--data {p.source}: pair {p.pair_id}", f"at t = {p.t[i0]:g} s the front car is "
+                                  f"{dv:.3g} m/s faster at a gap of {p.gap[i0]:.3g} m; no lead-in into that start "
+                                  "keeps the gap before it > 0")
         for j, i0 in enumerate(starts):
             i1 = starts[j + 1] if j + 1 < len(starts) else n - 1
             sl = slice(i0, i1 + 1)
