@@ -23,6 +23,7 @@ SUBCOMMANDS: dict[str, str] = {
     "evaluate": "evaluate",
     "calibrate": "calibrate",
     "campaign": "campaign",
+    "compare": "compare",
     "node": "node",
     "plant": "plant",
 }
