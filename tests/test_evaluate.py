@@ -315,6 +315,24 @@ def test_bad_grid_unreachable_scheduler_and_unwritable_out_exit_2(tmp_path: Path
     assert not (tmp_path / "f" / "runs").exists()  # refused before any run
 
 
+def test_nodes_sets_the_tree_size_of_every_sdhl_run(tmp_path: Path, build_dir: Path) -> None:
+    """--nodes 20: the SDHL runs use (and build) the 20-node solver, recorded in the records and the campaign;
+    the baseline's one-branch tree is the same; a size out of range is a one-line error."""
+    out = tmp_path / "n20"
+    proc = run_cli("--cells", "case2_a-6_r5", "--seeds", "1", "--duration", "12", "--nodes", "20", "--out", str(out),
+                   "--build-dir", str(build_dir), "--tree-sizes", "10", "--no-figures", "--no-progress", "--json")
+    assert proc.returncode == 0, proc.stderr
+    sdhl = json.loads((out / "runs" / "case2_a-6_r5__sdhl__s0000.json").read_text())
+    base = json.loads((out / "runs" / "case2_a-6_r5__baseline__s0000.json").read_text())
+    from sdhl_runtime.config import spec_hash
+
+    variant = build_dir / "variants" / spec_hash(SdhlConfig().with_nodes(20))  # not the default: its own folder
+    assert sdhl["solver_sha256"] == ev.file_digest(variant / "sdhl_n20" / "libsdhl_n20.so")
+    assert base["solver_sha256"] == ev.file_digest(variant / "baseline_n11" / "libbaseline_n11.so")
+    assert "sdhl_n20" in json.loads((out / "metrics.json").read_text())["campaign"]["solvers"]
+    _one_line_exit_2(run_cli("--nodes", "1", "--out", str(tmp_path / "bad"), "--build-dir", str(build_dir)), "n_max")
+
+
 def test_scheduler_without_distributed_installed_is_one_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(sys.modules, "distributed", None)  # import distributed -> ImportError
     with pytest.raises(ev.ConfigError, match=r"--scheduler: needs the 'distributed' package"):
