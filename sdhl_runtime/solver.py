@@ -78,7 +78,7 @@ class StepResult(NamedTuple):
 
 
 # The measured head of the input vector, IN_FOLLOWER .. IN_NPLAN (contiguous), written with one pack_into: 13
-# ctypes item stores cost about as much again (docs/performance.md, "The Python side of the step").
+# ctypes item stores cost about as much again (docs/performance.md, "Call overhead").
 _IN_HEAD = struct.Struct(f"={IN_NPLAN + 1}d")
 assert (IN_FOLLOWER, IN_V, IN_A, IN_VL, IN_AL, IN_GAP_L, IN_RADAR_GAP, IN_RANGE_RATE, IN_A_HV, IN_VP, IN_AP, IN_GAP_P,
         IN_NPLAN) == tuple(range(IN_NPLAN + 1))
@@ -218,10 +218,11 @@ class Controller:
         if code != 0 or not math.isfinite(u[0]):
             reason = "non_finite" if code == 0 else STATUS_NAMES.get(code, f"code_{code}")
             return self._fallback_result(s, reason, info)
+        # info and u are tuples (unpack_from): their slices are the result's tuples as they are
         return StepResult(u[0], u, info[INFO_OBJECTIVE], "ok", int(info[INFO_ITERS]), int(info[INFO_NODES]),
                           int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE], info[INFO_T_CONDENSE],
-                          info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]), info[INFO_KKT],
-                          SOLVER_NAMES[int(info[INFO_SOLVER])], tuple(info[INFO_PRED_V:INFO_PRED_SD_GAP + 1]))
+                          info[INFO_T_SOLVE], info[INFO_X0:INFO_X0 + 5], info[INFO_KKT],
+                          SOLVER_NAMES[int(info[INFO_SOLVER])], info[INFO_PRED_V:INFO_PRED_SD_GAP + 1])
 
     def _fallback_result(self, s: ControllerInput, reason: str, info: Any) -> StepResult:
         # The ACC law of fallback.py without a history: as on entering ACC (the reference is the current gap, so
@@ -231,7 +232,7 @@ class Controller:
         u0 = self.fallback.command(s.v, s.gap_pred, s.v_pred - s.v, self.a_min, self.a_max, lead_accel=s.a_pred)
         return StepResult(u0, (u0,) * self.horizon, math.nan, f"fallback:{reason}", int(info[INFO_ITERS]),
                           int(info[INFO_NODES]), int(info[INFO_DEPTH]), info[INFO_T_TOTAL], info[INFO_T_TREE],
-                          info[INFO_T_CONDENSE], info[INFO_T_SOLVE], tuple(info[INFO_X0:INFO_X0 + 5]))
+                          info[INFO_T_CONDENSE], info[INFO_T_SOLVE], info[INFO_X0:INFO_X0 + 5])
 
     # -- the leader model at run time -------------------------------------------------------------------------
 

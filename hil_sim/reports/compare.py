@@ -13,12 +13,13 @@ bought with gap). Nothing is re-run: a campaign is read as it was written.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
 from sdhl_runtime.errors import ConfigError
+
+from ..campaigns.run_metrics import finite_number as _num
 
 DEFAULT_X = "rms_jerk.f1"
 DEFAULT_Y = "min_gap.f1"
@@ -69,10 +70,6 @@ def load_campaign(path: Path, label: str | None = None) -> Campaign:
     return Campaign(label=label or (path.parent.name if path.is_file() else path.name), path=path,
                     grid=str(camp.get("grid", "?")), driver=str(camp.get("driver", "?")), cells=_cell_ids(camp),
                     headline=headline, checks={k: v for k, v in checks.items() if isinstance(v, dict)})
-
-
-def _num(x: Any) -> float | None:
-    return float(x) if isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) else None
 
 
 def _change(entry: dict[str, Any] | None) -> dict[str, Any]:
@@ -161,6 +158,12 @@ def markdown(result: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _error_bar(ch: dict[str, Any]) -> list[list[float]]:
+    """matplotlib's [[below], [above]] of a change's mean from its CI (0 on a side without a bound)."""
+    m, (lo, hi) = ch["mean_pct"], ch["ci95_pct"]
+    return [[m - (m if lo is None else lo)], [(m if hi is None else hi) - m]]
+
+
 def plot_tradeoff(result: dict[str, Any], x: str, y: str, path: Path, line: bool = False) -> Path:
     """One point per campaign: the change of metric ``x`` against that of ``y`` (SDHL against the baseline, %),
     with the 95 % CIs as error bars and the campaign's label beside it; ``line`` joins the points in the order
@@ -174,26 +177,20 @@ def plot_tradeoff(result: dict[str, Any], x: str, y: str, path: Path, line: bool
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.0, 5.0))
-    drawn = 0
     path_x: list[float] = []
     path_y: list[float] = []
     for c in result["campaigns"]:
         cx, cy = c["changes"][x], c["changes"][y]
         if cx["mean_pct"] is None or cy["mean_pct"] is None:
             continue
-        xerr = [[cx["mean_pct"] - (cx["ci95_pct"][0] if cx["ci95_pct"][0] is not None else cx["mean_pct"])],
-                [(cx["ci95_pct"][1] if cx["ci95_pct"][1] is not None else cx["mean_pct"]) - cx["mean_pct"]]]
-        yerr = [[cy["mean_pct"] - (cy["ci95_pct"][0] if cy["ci95_pct"][0] is not None else cy["mean_pct"])],
-                [(cy["ci95_pct"][1] if cy["ci95_pct"][1] is not None else cy["mean_pct"]) - cy["mean_pct"]]]
-        ax.errorbar([cx["mean_pct"]], [cy["mean_pct"]], xerr=xerr, yerr=yerr, fmt="o", capsize=3)
+        ax.errorbar([cx["mean_pct"]], [cy["mean_pct"]], xerr=_error_bar(cx), yerr=_error_bar(cy), fmt="o", capsize=3)
         ax.annotate(c["label"], (cx["mean_pct"], cy["mean_pct"]), textcoords="offset points", xytext=(6, 4),
                     fontsize=8)
         path_x.append(cx["mean_pct"])
         path_y.append(cy["mean_pct"])
-        drawn += 1
-    if line and drawn > 1:
+    if line and len(path_x) > 1:
         ax.plot(path_x, path_y, color="0.5", lw=0.8, zorder=0)
-    if drawn == 0:
+    if not path_x:
         plt.close(fig)
         raise ConfigError("--plot", f"no campaign has both {x} and {y}")
     ax.axhline(0.0, color="0.6", lw=0.8)
