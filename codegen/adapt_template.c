@@ -8,7 +8,7 @@
  *       fvdm     a(k+1)        = th0 u(s) + th1 v + th2 r,          th = [beta v0, -beta, lambda]
  *       paper    a(k+1)        = th0 u(s) + th1 v,                  th = [beta v0, -beta]
  *     with u(s) = (tanh(s/s_c - alpha) + tanh(alpha)) / 2, r the range rate, weights 1/(v dt) (the noise
- *     variance is sigma0^2 v dt). Forgetting pulls towards the prior (a ridge of prior_samples samples); a sample
+ *     variance is sigma0^2 v dt; with the flat spread 1/(dt min(v / ramp, 1)^2)). Forgetting pulls towards the prior (a ridge of prior_samples samples); a sample
  *     without excitation (standstill, constant speed) is not used, and the information then fades to the prior
  *     with the slower time constant fade_s;
  *   - the noise: sigma0^2 is the forgetting mean of the squared 1 s-ahead errors of the leader's speed and radar
@@ -32,6 +32,9 @@
 #define RING PRED_STEPS
 
 static const double DT = $dt;
+/* the speed's share of the spread's variance: v (sqrt_v), or min(v / SPREAD_RAMP_V, 1)^2 (flat: 0 < ramp) */
+#define SPREAD_FLAT $spread_flat
+static const double SPREAD_RAMP_V = $spread_ramp_v;
 /* the HV's share of the variance of the predicted gap (solver.h's HV_GAP_VAR): it does not scale with sigma0 */
 static const double HV_GAP_VAR = $hv_gap_var;
 /* the per-sample information of a typical regressor: u ~ 0.5, v ~ 10 m/s, r ~ 1 m/s, a ~ 0.5 m/s^2 */
@@ -216,7 +219,9 @@ int ${prefix}_adapt_update(void *workspace, double *in, const double *prev_info)
         int informative = pv >= o[ADAPT_OPT_V_MIN] && (fabs(pa) > ex || fabs(a) > ex || fabs(pr) > 4.0 * ex);
         if (informative && o[ADAPT_OPT_ADAPT_MEAN] != 0.0) {
             double phi[4], y = MODEL == 2 ? a - pa : a;
-            double w = 1.0 / ((pv > o[ADAPT_OPT_V_MIN] ? pv : o[ADAPT_OPT_V_MIN]) * DT);
+            const double vw = pv > o[ADAPT_OPT_V_MIN] ? pv : o[ADAPT_OPT_V_MIN];
+            const double ramp = vw / SPREAD_RAMP_V < 1.0 ? vw / SPREAD_RAMP_V : 1.0;
+            double w = 1.0 / ((SPREAD_FLAT ? ramp * ramp : vw) * DT);
             phi[0] = 0.5 * (tanh(ps / e->prior[DRV_SC] - e->prior[DRV_ALPHA]) + e->tanh_alpha);
             phi[1] = pv;
             phi[2] = pr;

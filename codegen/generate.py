@@ -21,7 +21,7 @@ import numpy as np
 
 from sdhl_runtime import config as _config
 from sdhl_runtime.config import BRANCHINGS, GENERATOR_VERSION, ISO15622_ENVELOPE, LIMITS, SdhlConfig, spec_hash
-from sdhl_runtime.driver_model import gauss_hermite, hv_decay, hv_gap_variance
+from sdhl_runtime.driver_model import SPREAD_RAMP_V, gauss_hermite, hv_decay, hv_gap_variance
 from sdhl_runtime.errors import InternalError
 
 from sdhl_runtime.solver import PRED_HORIZON_S
@@ -120,7 +120,7 @@ def generate_sources(config: SdhlConfig) -> dict[str, str]:
     adapt = Template(ADAPT_TEMPLATE.read_text()).substitute(
         generator_version=GENERATOR_VERSION, spec_hash=spec_hash(config), prefix=prefix,
         model_id=_config.MODELS.index(d.model), dt=repr(v.dt), pred_steps=round(PRED_HORIZON_S / v.dt),
-        hv_gap_var=hv_var)
+        hv_gap_var=hv_var, spread_flat=1 if d.spread == "flat" else 0, spread_ramp_v=repr(SPREAD_RAMP_V))
     return {
         # CasADi's fixed calling convention passes work arrays this function does not need
         f"{prefix}_condense.c": banner + '#pragma GCC diagnostic ignored "-Wunused-parameter"\n' + cond_c,

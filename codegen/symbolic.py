@@ -3,7 +3,8 @@
 * **Leader models.** Each kind of ``sdhl_runtime.config.MODELS`` is one function in :data:`LEADER_MEANS`: the mean
   of the leader's next acceleration from its state ``(v, s, a, v_HV)`` (speed, radar gap, acceleration, speed of
   the vehicle ahead) and the parameters ``p`` (``sdhl_runtime.solver.DRIVER_PARAMS`` order). The spread
-  ``sigma0 sqrt(v dt)`` (no diffusion at standstill) is common to all. Which parameter values are valid is the
+  ``sigma0 sqrt(v dt)`` (no diffusion at standstill) is common to all, or ``driver.spread: flat``'s
+  ``sigma0 sqrt(dt)`` ramped below 1 m/s. Which parameter values are valid is the
   schema ``sdhl_runtime.config.DRIVER_SCHEMA``; the step's check is generated from it.
 * **Prediction model (Definition 1, eq. 6-9).** The state ``x = [h_L* - h_L, v_L - v, h_P* - h_P, v_P - v, a]``
   from the measurements, its continuous-time dynamics with the first-order actuator lag, and the Euler
@@ -25,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from sdhl_runtime.config import DRIVER_SCHEMA, SdhlConfig
+from sdhl_runtime.driver_model import SPREAD_RAMP_V
 from sdhl_runtime.solver import DRIVER_PARAMS
 
 # The leader state a model reads, in the order of the generated function's second argument.
@@ -43,6 +45,7 @@ class Env:
     dt: float
     a_min: float
     a_max: float
+    spread: str = "sqrt_v"  # sdhl_runtime.config.SPREADS
 
 
 def _p(p: Any) -> dict[str, Any]:
@@ -81,15 +84,20 @@ LEADER_MEANS: dict[str, Callable[[dict[str, Any], dict[str, Any], Env], Any]] = 
 
 
 def leader_spread(p: dict[str, Any], x: dict[str, Any], env: Env) -> Any:
-    """Standard deviation of the next acceleration: ``sigma0 sqrt(v dt)``, v clipped at 0."""
+    """Standard deviation of the next acceleration: ``sigma0 sqrt(v dt)``, v clipped at 0; with the "flat"
+    spread ``sigma0 sqrt(dt) min(v / SPREAD_RAMP_V, 1)`` (``sdhl_runtime.driver_model.spread_factor``)."""
+    import math
+
     import casadi as ca
 
-    return p["sigma0"] * ca.sqrt(ca.fmax(x["v"], 0.0) * env.dt)
+    if env.spread == "sqrt_v":
+        return p["sigma0"] * ca.sqrt(ca.fmax(x["v"], 0.0) * env.dt)
+    return p["sigma0"] * math.sqrt(env.dt) * ca.fmin(ca.fmax(x["v"], 0.0) / SPREAD_RAMP_V, 1.0)
 
 
 def _env(config: SdhlConfig) -> Env:
     v = config.vehicle
-    return Env(dt=v.dt, a_min=v.a_min, a_max=v.a_max)
+    return Env(dt=v.dt, a_min=v.a_min, a_max=v.a_max, spread=config.driver.spread)
 
 
 def leader_moments(config: SdhlConfig, name: str = "leader_moments") -> Any:

@@ -78,6 +78,10 @@ MODELS = ("paper", "fvdm", "ou_fvdm")
 # the predictive distribution itself (each branch carrying its quadrature weight), which stays informative at any
 # noise level.
 BRANCHINGS = ("paper", "gauss_hermite")
+# The spread of the leader's next acceleration: the paper's ``sigma0 sqrt(v dt)`` ("sqrt_v"), or "flat",
+# ``sigma0 sqrt(dt)`` whatever the speed, ramped down linearly below driver_model.SPREAD_RAMP_V so that a leader
+# at standstill still has no diffusion.
+SPREADS = ("sqrt_v", "flat")
 
 
 # The leader model's parameters, in the order of the compiled step's input (sdhl_runtime.solver.DRIVER_PARAMS),
@@ -112,6 +116,7 @@ class DriverModel:
     # constant: a_HV(k) = a_HV(0) exp(-k dt / tau_hv), the HV's speed stopping at 0 (driver_model.hv_speeds). The
     # leader's model then sees the HV slow down or speed up. 0 (the paper) holds the HV at its measured speed.
     tau_hv: float = 0.0
+    spread: str = "sqrt_v"  # one of SPREADS
 
     def __post_init__(self) -> None:
         for name, region in DRIVER_SCHEMA:
@@ -124,6 +129,8 @@ class DriverModel:
         if self.branching not in BRANCHINGS:
             raise ConfigError("driver.branching", f"must be one of {', '.join(BRANCHINGS)}, got {self.branching!r}")
         _check_int("driver.branches", self.branches, 1, 9)
+        if self.spread not in SPREADS:
+            raise ConfigError("driver.spread", f"must be one of {', '.join(SPREADS)}, got {self.spread!r}")
 
     @property
     def n_branches(self) -> int:
@@ -310,6 +317,8 @@ class SdhlConfig:
         del out["adapt"], out["adapt_options"]
         if self.weights.depth_power == 1.0:  # the default leaves earlier spec hashes valid
             del out["weights"]["depth_power"]
+        if self.driver.spread == "sqrt_v":  # the same for the paper's spread
+            del out["driver"]["spread"]
         return out
 
     def params_json(self) -> dict[str, Any]:
@@ -348,6 +357,7 @@ class SdhlConfig:
                 "branches": d.branches,
                 "sigma_hv": d.sigma_hv,
                 "tau_hv": d.tau_hv,
+                "spread": d.spread,
             },
         }
 

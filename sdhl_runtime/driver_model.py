@@ -26,6 +26,23 @@ _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 MASS_FLOOR = 1e-250
 # A leader at (or numerically below) standstill has no diffusion: all mass goes to the interval holding the mean.
 SIGMA_FLOOR = 1e-12
+# m/s: below this speed the "flat" spread (config.SPREADS) ramps linearly down to no diffusion at standstill.
+SPREAD_RAMP_V = 1.0
+
+
+def spread_factor(spread: str, v: float) -> float:
+    """The speed's factor in the spread of the next acceleration, ``std = sigma0 sqrt(dt) * factor``:
+    ``sqrt(v)`` for the paper's "sqrt_v", ``min(v / SPREAD_RAMP_V, 1)`` for "flat" (v clipped at 0). Written in
+    the order of operations of the generated C (codegen/symbolic.py, ``leader_spread``)."""
+    v = max(v, 0.0)
+    return math.sqrt(v) if spread == "sqrt_v" else min(v / SPREAD_RAMP_V, 1.0)
+
+
+def spread_variance(spread: str, v: float | np.ndarray) -> float | np.ndarray:
+    """``spread_factor`` squared, vectorised: ``v`` ("sqrt_v") or ``min(v / SPREAD_RAMP_V, 1)^2`` ("flat"),
+    v clipped at 0; the variance of the next acceleration is ``sigma0^2 dt`` times this."""
+    v = np.maximum(np.asarray(v, dtype=float), 0.0)
+    return v if spread == "sqrt_v" else np.minimum(v / SPREAD_RAMP_V, 1.0) ** 2
 
 
 def hv_gap_variance(steps: int, dt: float) -> float:
@@ -123,8 +140,9 @@ def mean_acceleration(model: DriverModel, v: float | np.ndarray, s: float | np.n
 
 
 def acceleration_std(model: DriverModel, v: float | np.ndarray, dt: float) -> float | np.ndarray:
-    """Standard deviation of a_L over one step: sigma0 * sqrt(v * dt) (v clipped at 0)."""
-    return model.sigma0 * np.sqrt(np.maximum(np.asarray(v, dtype=float), 0.0) * dt)
+    """Standard deviation of a_L over one step: sigma0 * sqrt(v * dt) (v clipped at 0), or with the "flat" spread
+    sigma0 * sqrt(dt) ramped below SPREAD_RAMP_V (:func:`spread_variance`)."""
+    return model.sigma0 * np.sqrt(spread_variance(model.spread, v) * dt)
 
 
 def _upper_tail(z: float) -> float:
@@ -183,7 +201,8 @@ def branch_moments(model: DriverModel, v: float, s: float, dt: float, a: float =
     * ``ou_fvdm``: ``a + dt / tau_r (a* - a)``, the acceleration relaxing towards the target (AR(1)), the noise
       acting on that relaxation.
 
-    The spread is ``sigma0 sqrt(v dt)`` for every model (no diffusion at standstill). Written with ``math`` (the C
+    The spread is ``sigma0 sqrt(v dt)`` for every model (no diffusion at standstill), or with ``spread: flat``
+    ``sigma0 sqrt(dt) min(v / SPREAD_RAMP_V, 1)``. Written with ``math`` (the C
     library) in the same order of operations as the generated C, so the reference tree and the compiled one see
     bit-identical branch probabilities.
     """
@@ -193,7 +212,10 @@ def branch_moments(model: DriverModel, v: float, s: float, dt: float, a: float =
         mean = min(max(mean + model.lam * dv, a_min), a_max)
         if model.model == "ou_fvdm":
             mean = a + dt / model.tau_r * (mean - a)
-    std = model.sigma0 * math.sqrt(max(v, 0.0) * dt)
+    if model.spread == "sqrt_v":
+        std = model.sigma0 * math.sqrt(max(v, 0.0) * dt)
+    else:
+        std = model.sigma0 * math.sqrt(dt) * spread_factor(model.spread, v)
     return mean, std
 
 
@@ -230,15 +252,16 @@ def sample_acceleration(
 ) -> float:
     """One draw of eq. 11 (continuous, not discretised): what a simulated human leader does."""
     dw = rng.normal(0.0, math.sqrt(dt))
-    return float(mean_acceleration(model, v, s)) + model.sigma0 * math.sqrt(max(v, 0.0)) * dw
+    return float(mean_acceleration(model, v, s)) + model.sigma0 * spread_factor(model.spread, v) * dw
 
 
 def one_step_loglik(
     model: DriverModel, v: Sequence[float], s: Sequence[float], a_next: Sequence[float], dt: float
 ) -> np.ndarray:
-    """Log-density of observed next-step accelerations under N(mean, sigma0^2 * v * dt)."""
+    """Log-density of observed next-step accelerations under N(mean, sigma0^2 * v * dt) (with the "flat"
+    spread, sigma0^2 * dt * :func:`spread_variance`)."""
     v = np.asarray(v, dtype=float)
     mu = mean_acceleration(model, v, np.asarray(s, dtype=float))
-    var = model.sigma0**2 * np.maximum(v, 1e-6) * dt
+    var = model.sigma0**2 * np.maximum(spread_variance(model.spread, v), 1e-6) * dt
     r = np.asarray(a_next, dtype=float) - mu
     return -0.5 * (np.log(2.0 * np.pi * var) + r * r / var)

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sdhl_runtime.adapt import AdaptOptions as Options
+from sdhl_runtime.driver_model import spread_variance
 
 MODELS = ("paper", "fvdm", "ou_fvdm")
 # the per-sample information of a typical regressor (u ~ 0.5, v ~ 10 m/s, range rate ~ 1 m/s, a ~ 0.5 m/s^2)
@@ -29,6 +30,7 @@ class Estimator:
     a_max: float = 3.0
     opt: Options = field(default_factory=Options)
     hv_gap_var: float = 0.0  # the HV's share of the predicted gap's variance (not scaled by sigma0)
+    spread: str = "sqrt_v"  # the leader model's spread (config.SPREADS): the regression's noise weights
 
     def __post_init__(self) -> None:
         self.m = MODELS.index(self.model)
@@ -125,7 +127,7 @@ class Estimator:
             if informative and o.adapt_mean:
                 phi = self.regressor(self.prev)
                 y = a - pa if self.m == 2 else a
-                w = 1.0 / (max(pv, o.v_min) * self.dt)
+                w = 1.0 / (spread_variance(self.spread, max(pv, o.v_min)) * self.dt)
                 self.R = self.rho * self.R + (1 - self.rho) * o.prior_samples * self.D + w * np.outer(phi, phi)
                 self.b = self.rho * self.b + (1 - self.rho) * o.prior_samples * self.D @ self.theta0 + w * phi * y
                 self.updates += 1

@@ -121,22 +121,29 @@ def _prior(ctrl: Controller) -> dict[str, float]:
 MEAN = AdaptOptions(adapt_mean=True)
 
 
-@pytest.mark.parametrize("model, options, sigma_hv", [
-    ("ou_fvdm", AdaptOptions(), 0.35),  # the default: sigma0 alone, with the HV's share of the gap's spread
-    ("ou_fvdm", AdaptOptions(), 0.0),  # without it
-    ("ou_fvdm", MEAN, 0.35),  # the mean dynamics and sigma0
-    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0, adapt_mean=True), 1.0),
-    ("fvdm", MEAN, 0.35),
-    ("paper", MEAN, 0.0),
+@pytest.mark.parametrize("model, options, sigma_hv, spread", [
+    ("ou_fvdm", AdaptOptions(), 0.35, "sqrt_v"),  # the default: sigma0 alone, with the HV's share of the gap's spread
+    ("ou_fvdm", AdaptOptions(), 0.0, "sqrt_v"),  # without it
+    ("ou_fvdm", MEAN, 0.35, "sqrt_v"),  # the mean dynamics and sigma0
+    ("ou_fvdm", AdaptOptions(memory_s=5.0, fade_s=20.0, prior_samples=3.0, z2_cap=4.0, adapt_mean=True), 1.0,
+     "sqrt_v"),
+    ("fvdm", MEAN, 0.35, "sqrt_v"),
+    ("paper", MEAN, 0.0, "sqrt_v"),
+    # the flat spread: the regression's weights, and (v_min below the ramp's 1 m/s) the ramp
+    ("ou_fvdm", MEAN, 0.35, "flat"),
+    ("ou_fvdm", AdaptOptions(adapt_mean=True, v_min=0.3), 0.35, "flat"),
 ])
-def test_compiled_estimator_equals_the_independent_reference(model, options, sigma_hv):
+def test_compiled_estimator_equals_the_independent_reference(model, options, sigma_hv, spread):
     config = CALIBRATED.with_driver(model=model, sigma_hv=sigma_hv) if model != "paper" else CALIBRATED.with_driver(
         model="paper", lam=0.0, sigma_hv=sigma_hv)
+    config = config.with_driver(spread=spread)
     ctrl = _adaptive(config, options)
-    ref = Estimator(model, _prior(ctrl), opt=options, hv_gap_var=hv_gap_var(config))
+    ref = Estimator(model, _prior(ctrl), opt=options, hv_gap_var=hv_gap_var(config), spread=spread)
     samples = simulated_leader(900, seed=4)
     # a standstill stretch and a gap in the samples are part of the sequence
     samples[300:360] = [(0.0, 0.0, 4.0, 0.0)] * 60
+    if spread == "flat":  # a crawl below the ramp's 1 m/s, accelerating and braking (informative samples)
+        samples[400:460] = [(0.6 + 0.3 * math.sin(i / 3.0), 0.3 * math.cos(i / 3.0), 5.0, 0.1) for i in range(60)]
     worst, previous = 0.0, None
     for k, x in enumerate(samples):
         if k == 600:

@@ -553,6 +553,25 @@ def test_family_recovers_the_parameters_of_the_model_that_made_the_data(truth: D
     assert fit["objective"] <= float(f_true[0]) + 1e-4
 
 
+# the same driver with the flat spread: sigma0 sqrt(dt) at every speed, about OU_TRUE's at 12 m/s
+OU_FLAT = dataclasses.replace(OU_TRUE, spread="flat", sigma0=0.5)
+
+
+@pytest.mark.parametrize("truth", [OU_FLAT, OU_TRUE], ids=["flat", "sqrt_v"])
+def test_the_family_fit_tells_the_spread_of_the_driver_that_made_the_data(truth: DriverModel) -> None:
+    """Leaders behind HVs at 4-19 m/s: the fit with the spread that made the data has the lower objective, and
+    the flat fit recovers its sigma0."""
+    pairs = _family_pairs(truth, 3)
+    st = fam.prediction_starts(pairs, 10, EXACT_A.stride, EXACT_A.v_min, EXACT_A.accel_window_s)
+    fits = {spread: fam.fit_model("ou_fvdm", st, dataclasses.replace(EXACT_A, spread=spread), DT)
+            for spread in ("sqrt_v", "flat")}
+    other = "sqrt_v" if truth.spread == "flat" else "flat"
+    assert fits[truth.spread]["objective"] < fits[other]["objective"] - 0.01
+    if truth.spread == "flat":
+        assert fits["flat"]["params"]["sigma0"] == pytest.approx(truth.sigma0, rel=0.08)
+        assert fits["flat"]["params"]["tau_r"] == pytest.approx(truth.tau_r, rel=0.2)
+
+
 def _monte_carlo(model: DriverModel, v: float, s: float, a: float, v_hv: float, a_hv: float, n: int, k: int,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """k-step-ahead samples of (v, s) of the tree's recursion, drawn with the scalar branch_moments. The leader's
@@ -578,8 +597,8 @@ def _monte_carlo(model: DriverModel, v: float, s: float, a: float, v_hv: float, 
 @pytest.mark.parametrize("model", [FVDM_TRUE, OU_TRUE, DriverModel(v0=22.0, beta=0.4, s_c=8.0, alpha=2.0,
                                                                    sigma0=0.3),
                                    dataclasses.replace(OU_TRUE, sigma_hv=0.4),
-                                   dataclasses.replace(OU_TRUE, sigma_hv=0.3, tau_hv=0.8)],
-                         ids=["fvdm", "ou_fvdm", "paper", "ou_fvdm-with-hv", "ou_fvdm-with-hv-accel"])
+                                   dataclasses.replace(OU_TRUE, sigma_hv=0.3, tau_hv=0.8), OU_FLAT],
+                         ids=["fvdm", "ou_fvdm", "paper", "ou_fvdm-with-hv", "ou_fvdm-with-hv-accel", "ou_fvdm-flat"])
 def test_predictive_moments_match_a_monte_carlo_of_the_same_model(model: DriverModel) -> None:
     rng = np.random.default_rng(11)
     # (v, s, a, v_HV, a_HV): the HV braking hard behind the first start, speeding up in front of the second
@@ -589,7 +608,7 @@ def test_predictive_moments_match_a_monte_carlo_of_the_same_model(model: DriverM
                     np.zeros(2, dtype=int), 2)
     names = fam.PARAMS[model.model] if model.tau_hv > 0 else [p for p in fam.PARAMS[model.model] if p != "tau_hv"]
     vals = {n: np.array([getattr(model, n)]) for n in names}
-    mo = fam.predict(model.model, vals, st, 10, DT)
+    mo = fam.predict(model.model, vals, st, 10, DT, model.spread)
     n = 4000
     for j, (v, s, a, v_hv, a_hv) in enumerate(states):
         for k in (5, 10):
@@ -683,6 +702,30 @@ def test_family_cli_writes_params_with_provenance_and_scores(tmp_path: Path, cap
     # the controller settings the shipped file carries too
     assert config.weights.node_weight == "per_depth" and config.weights.M == 100.0
     assert (tmp_path / "family.png").stat().st_size > 20_000
+    assert config.driver.spread == "sqrt_v" and "spread" not in stored["driver"]
+
+
+def test_family_cli_writes_the_flat_spread_it_fitted(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pairs = _family_pairs(OU_FLAT, 9)[::2]
+    path = write_csv(tmp_path / "flat.csv", [{"pair_id": np.full(p.n, p.pair_id), "t": p.t, "v_leader": p.v_leader,
+                                              "a_leader": p.a_leader, "v_follower": p.v_follower,
+                                              "a_follower": p.a_follower, "gap": p.gap} for p in pairs])
+    out = tmp_path / "flat.json"
+    rc = main(["calibrate", "--data", str(path), "--model", "ou_fvdm", "--spread", "flat", "--folds", "2",
+               "--out", str(out), "--no-progress", "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    stored = json.loads(out.read_text())
+    assert stored["driver"]["spread"] == "flat" and stored["family"]["settings"]["spread"] == "flat"
+    config = load_driver_params(out)
+    assert config.driver.spread == "flat"
+    assert config.driver.sigma0 == pytest.approx(OU_FLAT.sigma0, rel=0.15)
+    cv = stored["scores"]["cross_validated"]
+    assert 0.85 <= cv["ou_fvdm"]["cov90_speed@1s"] <= 0.95
+    with pytest.raises(SystemExit) as exc:
+        main(["calibrate", "--data", str(path), "--model", "ou_fvdm", "--spread", "wide"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and len(err.strip().splitlines()) == 1 and "--spread" in err, err
 
 
 def test_family_cli_rejects_an_unknown_model(tmp_path: Path, capsys: pytest.CaptureFixture[str],

@@ -423,6 +423,9 @@ def test_backup_qp_solver_takes_over_when_the_ipm_fails():
     {"branching": "gauss_hermite", "branches": 5, "sigma0": 2.0},
     {"model": "ou_fvdm", "lam": 0.4, "tau_r": 1.5, "sigma0": 1.0, "branching": "gauss_hermite", "branches": 3,
      "tau_hv": 1.2},
+    {"model": "ou_fvdm", "lam": 0.4, "tau_r": 1.5, "sigma0": 2.0, "branching": "gauss_hermite", "branches": 3,
+     "spread": "flat"},
+    {"sigma0": 3.0, "spread": "flat"},
 ])
 def test_leader_models_and_quadrature_branching_match_the_reference(driver):
     """Every leader model and branching of the params: the compiled tree equals the reference's node for node,

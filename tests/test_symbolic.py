@@ -20,6 +20,7 @@ from codegen import symbolic
 from codegen.model import LinearModel
 from sdhl_runtime.config import DRIVER_SCHEMA, MODELS, DriverModel, SdhlConfig, Vehicle
 from sdhl_runtime.driver_model import branch_moments, hv_speeds
+from sdhl_runtime.state import ControllerInput
 from sdhl_runtime.errors import ConfigError
 from sdhl_runtime.solver import DRIVER_PARAMS, IN_V0, driver_vector
 
@@ -41,9 +42,9 @@ def _call(lib, name: str, args: list[np.ndarray], n_out: list[int]) -> list[np.n
     return outs
 
 
-def _config(model: str) -> SdhlConfig:
+def _config(model: str, spread: str = "sqrt_v") -> SdhlConfig:
     driver = DriverModel(model=model, lam=0.4 if model != "paper" else 0.0, tau_r=1.7 if model == "ou_fvdm" else 1.0,
-                         branching="gauss_hermite" if model == "ou_fvdm" else "paper")
+                         branching="gauss_hermite" if model == "ou_fvdm" else "paper", spread=spread)
     return dataclasses.replace(SdhlConfig(), driver=driver)
 
 
@@ -52,15 +53,16 @@ def _random_parameters(rng: np.random.Generator) -> np.ndarray:
                      rng.uniform(0, 2), rng.uniform(0, 1.5), rng.uniform(0.3, 5)])
 
 
-@pytest.mark.parametrize("model", MODELS)
-def test_generated_leader_moments_equal_the_numpy_reference_bit_for_bit(model):
-    config = _config(model)
+@pytest.mark.parametrize("model,spread", [(m, "sqrt_v") for m in MODELS] + [("ou_fvdm", "flat"), ("paper", "flat")])
+def test_generated_leader_moments_equal_the_numpy_reference_bit_for_bit(model, spread):
+    config = _config(model, spread)
     lib = controller(config)._lib
     rng = np.random.default_rng(7)
     v = config.vehicle
     for k in range(2000):
         p = _random_parameters(rng)
-        speed = 0.0 if k % 10 == 0 else rng.uniform(-0.5, 40)  # standstill (no spread) and a hair below it
+        # standstill (no spread), a hair below it, and (flat) the ramp below 1 m/s
+        speed = 0.0 if k % 10 == 0 else rng.uniform(-0.5, 2.0) if k % 10 == 1 else rng.uniform(-0.5, 40)
         x = np.array([speed, rng.uniform(-5, 150), rng.uniform(-9, 4), rng.uniform(0, 40)])
         mean, sd = _call(lib, f"{config.solver_name}_leader_moments", [p, x], [1, 1])
         ref = dataclasses.replace(config.driver, **dict(zip(DRIVER_PARAMS, p)))
@@ -84,6 +86,41 @@ def test_the_step_uses_the_generated_model_for_its_tree():
     got = sorted(tree["a_leader"][i] for i in kids)
     assert got == pytest.approx(sorted(min(max(mean + sd * zi, -5.0), 3.0) for zi in z), abs=1e-12)
     assert sorted(tree["p_branch"][i] for i in kids) == pytest.approx(sorted(w), abs=1e-15)
+
+
+@pytest.mark.parametrize("spread", ["sqrt_v", "flat"])
+def test_the_trees_spread_follows_the_configured_speed_dependence(spread):
+    """The root's Gauss-Hermite children spread by ``sigma0 sqrt(v dt)`` (sqrt_v), or by ``sigma0 sqrt(dt)`` at any
+    speed above 1 m/s and linearly less below it (flat): measured on the compiled step's tree at four leader speeds,
+    against the analytic spread."""
+    config = _config("ou_fvdm", spread)
+    ctrl = controller(config)
+    d, dt = config.driver, config.vehicle.dt
+    z_max = max(symbolic_gauss_hermite(d.branches)[0])
+    for v_l in (0.5, 3.0, 12.0, 27.0):
+        # the leader at its equilibrium-ish state: a small mean, so no child is clipped at the bounds
+        r = ctrl.step(ControllerInput(2, v_l, 0.0, v_l, 0.0, 40.0, 25.0, 0.0, v_l, 0.0, 15.0))
+        assert r.ok
+        tree = ctrl.tree()
+        kids = sorted(tree["a_leader"][i] for i, parent in enumerate(tree["parent"]) if parent == 0)
+        assert -5.0 < kids[0] and kids[-1] < 3.0
+        want = d.sigma0 * math.sqrt(dt) * (math.sqrt(v_l) if spread == "sqrt_v" else min(v_l / 1.0, 1.0))
+        assert (kids[-1] - kids[0]) / (2.0 * z_max) == pytest.approx(want, rel=1e-9)
+
+
+def test_the_spread_is_a_params_file_field_that_leaves_the_papers_spec_hash(tmp_path):
+    from sdhl_runtime.config import load_driver_params, spec_hash
+
+    path = tmp_path / "flat.json"
+    path.write_text('{"driver": {"model": "ou_fvdm", "spread": "flat"}}')
+    flat = load_driver_params(path)
+    assert flat.driver.spread == "flat" and flat.params_json()["driver"]["spread"] == "flat"
+    # the paper's spread is not in the hash payload, so every library generated before stays valid
+    assert "spread" not in SdhlConfig().to_dict()["driver"]
+    assert spec_hash(flat) != spec_hash(flat.with_driver(spread="sqrt_v"))
+    path.write_text('{"driver": {"spread": "wide"}}')
+    with pytest.raises(ConfigError, match="driver.spread.*sqrt_v, flat"):
+        load_driver_params(path)
 
 
 def symbolic_gauss_hermite(m: int) -> tuple[list[float], list[float]]:
@@ -200,8 +237,8 @@ def test_the_build_digest_covers_the_symbolic_source(tmp_path, monkeypatch):
     gen.build_digest.cache_clear()
 
 
-@pytest.mark.parametrize("model", MODELS)
-def test_the_calibration_propagates_the_symbolic_model(model):
+@pytest.mark.parametrize("model,spread", [(m, "sqrt_v") for m in MODELS] + [("ou_fvdm", "flat")])
+def test_the_calibration_propagates_the_symbolic_model(model, spread):
     """`sdhl calibrate --model` fits the model the controller compiles: its vectorised moment propagation (mean
     and the Jacobian of the recursion, written by hand for speed) equals an extended-Kalman prediction built on
     the symbolic source's mean and its CasADi Jacobian."""
@@ -209,7 +246,7 @@ def test_the_calibration_propagates_the_symbolic_model(model):
 
     from hil_sim.calib_family import HORIZON, Starts, predict
 
-    config = _config(model)
+    config = _config(model, spread)
     v = config.vehicle
     rng = np.random.default_rng(11)
     n, K = 300, 4
@@ -221,24 +258,25 @@ def test_the_calibration_propagates_the_symbolic_model(model):
              "ou_fvdm": DRIVER_PARAMS}[model]
     tau_hv = 0.7  # the HV's measured acceleration in the forecast (some HVs stop within the horizon)
     got = predict(model, {**{k: np.array([p[DRIVER_PARAMS.index(k)]]) for k in names}, "tau_hv": np.array([tau_hv])},
-                  st, K, v.dt)
+                  st, K, v.dt, spread)
 
     f = symbolic.leader_moments(config)
     P, X = ca.SX.sym("p", 7), ca.SX.sym("x", 4)
-    mean = f(P, X)[0]
+    mean, sd = f(P, X)
     if model == "paper":  # the calibration clips the OVM's mean where the tree's branch values lie
         mean = ca.fmin(ca.fmax(mean, v.a_min), v.a_max)
-    g = ca.Function("g", [P, X], [mean, ca.jacobian(mean, X)])
+    # the one-step noise is the symbolic source's spread (its variance is what the tree branches on)
+    g = ca.Function("g", [P, X], [mean, ca.jacobian(mean, X), sd * sd])
     for i in range(0, n, 7):
         x = np.array([st.v[i], st.s[i], st.a[i], st.v_hv[i]])
         hv = hv_speeds(st.v_hv[i], st.a_hv[i], tau_hv, v.dt, K)
         cov = np.zeros((3, 3))
         for k in range(K):
-            m, J = (np.array(ca.DM(o)).ravel() for o in g(p, x))
+            m, J, q = (np.array(ca.DM(o)).ravel() for o in g(p, x))
             dv, ds, da = J[0], J[1], J[2]
             F = np.array([[1.0 + v.dt * dv, v.dt * ds, v.dt * da], [-v.dt, 1.0, 0.0], [dv, ds, da]])
             gn = np.array([v.dt, 0.0, 1.0])
-            cov = F @ cov @ F.T + p[4] ** 2 * v.dt * max(x[0], 0.0) * np.outer(gn, gn)
+            cov = F @ cov @ F.T + q[0] * np.outer(gn, gn)
             x = np.array([max(x[0] + v.dt * m[0], 0.0), x[1] + v.dt * (x[3] - x[0]), m[0], hv[k + 1]])
             assert got.mv[k, 0, i] == pytest.approx(x[0], rel=1e-12, abs=1e-12)
             assert got.ms[k, 0, i] == pytest.approx(x[1], rel=1e-12, abs=1e-12)

@@ -42,8 +42,8 @@ from scipy.optimize import minimize
 from scipy.signal import savgol_coeffs
 from scipy.stats import norm
 
-from sdhl_runtime.config import MODELS, DriverModel
-from sdhl_runtime.driver_model import HV_ACCEL_WINDOW_S, hv_gap_variance
+from sdhl_runtime.config import MODELS, SPREADS, DriverModel
+from sdhl_runtime.driver_model import HV_ACCEL_WINDOW_S, hv_gap_variance, spread_variance
 from sdhl_runtime.errors import ConfigError
 
 from ..jobs import progress_bar
@@ -105,6 +105,9 @@ class FamilySettings:
     obs_sd_v: float = 0.05  # m/s
     obs_sd_s: float = 0.01  # m
     maxiter: int = 60
+    # the speed dependence of the leader's spread (config.SPREADS): the paper's sqrt(v), or flat (ramped below
+    # 1 m/s); the same for every member of the family, the floor too
+    spread: str = "sqrt_v"
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -125,6 +128,8 @@ class FamilySettings:
             raise ConfigError("--accel-window", f"must be > 0 s, got {self.accel_window_s}")
         if self.maxiter < 1:
             raise ConfigError("--maxiter", f"must be >= 1, got {self.maxiter}")
+        if self.spread not in SPREADS:
+            raise ConfigError("--spread", f"must be one of {', '.join(SPREADS)}, got {self.spread!r}")
 
 
 # --- data: prediction starts and their k-step-ahead targets ----------------------------------------------
@@ -209,9 +214,11 @@ def _col(values: dict[str, np.ndarray], name: str, default: float) -> np.ndarray
     return values[name][:, None] if name in values else np.full((1, 1), default)
 
 
-def predict(kind: str, values: dict[str, np.ndarray], st: Starts, horizon: int, dt: float) -> Moments:
+def predict(kind: str, values: dict[str, np.ndarray], st: Starts, horizon: int, dt: float,
+            spread: str = "sqrt_v") -> Moments:
     """Moment propagation of the model ``kind`` for parameter sets ``values`` (each name -> (M,) array) from
-    every start of ``st``; see the module docstring."""
+    every start of ``st``; see the module docstring (``spread`` "flat": the one-step variance ``sigma0^2 dt``
+    instead of ``sigma0^2 v dt``, :func:`sdhl_runtime.driver_model.spread_variance`)."""
     sig2 = _col(values, "sigma0", 0.3) ** 2
     hv2 = _col(values, "sigma_hv", 0.0) ** 2
     m = sig2.shape[0]
@@ -252,7 +259,7 @@ def predict(kind: str, values: dict[str, np.ndarray], st: Starts, horizon: int, 
             else:
                 mean = target
                 mv_, ms_, ma_ = dtv, dts, 0.0
-        q = sig2 * dt * np.maximum(v, 0.0)
+        q = sig2 * dt * spread_variance(spread, v)
         # F rows (state order v, s, a): v' = v + dt a', s' = s + dt (v_HV - v), a' = mean(v, s, a) + noise
         f_av, f_as, f_aa = mv_, ms_, ma_
         f_vv, f_vs, f_va = 1.0 + dt * f_av, dt * f_as, dt * f_aa
@@ -348,7 +355,7 @@ class Space:
 
 def objective_values(kind: str, space: Space, z: np.ndarray, st: Starts, settings: FamilySettings,
                      dt: float) -> np.ndarray:
-    mo = predict(kind, space.values(z), st, settings.horizon, dt)
+    mo = predict(kind, space.values(z), st, settings.horizon, dt, settings.spread)
     nll = nll_terms(mo, st, settings.obs_sd_v, settings.obs_sd_s)["joint"]
     return nll.mean(axis=(0, 2))
 
@@ -415,7 +422,7 @@ class FamilyResult:
         return {"models": list(self.settings.models), "fits": self.fits, "cross_validation": self.cv,
                 "settings": {k: getattr(self.settings, k) for k in ("folds", "seed", "horizon", "stride", "v_min",
                                                                      "accel_window_s", "leader_accel", "obs_sd_v",
-                                                                     "obs_sd_s", "maxiter")},
+                                                                     "obs_sd_s", "maxiter", "spread")},
                 "starts": {"used": self.starts.n, "total": self.starts.n_total},
                 "runtime_s": round(self.runtime_s, 1)}
 
@@ -456,7 +463,7 @@ def compare_family(pairs: Sequence[Pair], settings: FamilySettings) -> FamilyRes
             bar.update(max(len(STARTS[kind]) * settings.maxiter - fit["iterations"], 0))
             fold_fits.append(fit)
             vals = {n: np.array([x]) for n, x in fit["params"].items()}
-            moments[f] = predict(kind, vals, st.subset(start_fold == f), settings.horizon, dt)
+            moments[f] = predict(kind, vals, st.subset(start_fold == f), settings.horizon, dt, settings.spread)
         full = fit_model(kind, st, settings, dt, bar)
         bar.update(max(len(STARTS[kind]) * settings.maxiter - full["iterations"], 0))
         fits[kind] = full

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 
 from sdhl_runtime.config import SdhlConfig, spec_hash
-from sdhl_runtime.driver_model import interval_edges
+from sdhl_runtime.driver_model import acceleration_std, interval_edges
 from sdhl_runtime.errors import PROJECT_ERRORS, ConfigError, SdhlError, exit_status
 from sdhl_runtime.state import MAX_ABS_ACCEL, MAX_GAP, MAX_SPEED, ControllerInput
 
@@ -652,7 +652,7 @@ def sweep_prob_floor(spec: CorpusSpec, config: SdhlConfig) -> _Block:
     edges = interval_edges(veh.a_min, veh.a_max, d.intervals)
     g = _grid(follower=[1, 2], v_l=np.geomspace(1e-6, 30.0, spec.prob_floor_speeds), edge=edges,
               side=[-1.0, 1.0], z=np.linspace(5.0, 9.0, spec.prob_floor_z))
-    std = d.sigma0 * np.sqrt(g["v_l"] * veh.dt)
+    std = acceleration_std(d, g["v_l"], veh.dt)
     mean = g["edge"] + g["side"] * g["z"] * std
     s = _equilibrium_gap(config, g["v_l"] + mean / d.beta)
     keep = np.isfinite(s) & (s >= 0.0) & (s <= MAX_GAP)
@@ -800,7 +800,7 @@ def kink_bits(corpus: Corpus, config: SdhlConfig) -> np.ndarray:
     bits |= np.where(near_edge, KINK_LEADER_EDGE, 0).astype(np.int8)
     still = (f["v_leader"] <= 0.1) | (f["v"] <= 0.1) | (f["v_pred"] <= 0.1)
     bits |= np.where(still, KINK_STANDSTILL, 0).astype(np.int8)
-    std = d.sigma0 * np.sqrt(np.maximum(f["v_leader"], 0.0) * veh.dt)
+    std = acceleration_std(d, f["v_leader"], veh.dt)
     with np.errstate(divide="ignore", invalid="ignore"):
         cdf = ndtr((edges[None, 1:-1] - mean[:, None]) / std[:, None])
     cdf = np.column_stack([np.zeros(len(corpus)), cdf, np.ones(len(corpus))])

@@ -73,6 +73,9 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--leader-accel", choices=("causal", "broadcast"), default="causal",
                    help="--model: the leader's acceleration at a prediction start: the causal 0.5 s slope of its "
                         "speed (default), or the file's acceleration column, as the leader broadcasts it")
+    p.add_argument("--spread", choices=("sqrt_v", "flat"), default="sqrt_v",
+                   help="--model: the speed dependence of the leader's spread: sigma0 sqrt(v dt), the paper's "
+                        "(default), or flat, sigma0 sqrt(dt) at any speed above 1 m/s (ramped to 0 at standstill)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
     add_json(p)
     p.set_defaults(func=run)
@@ -134,6 +137,8 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
     from hil_sim.calib.calib_data import load_pairs, parse_pair_ids
     from hil_sim.calib.calib_family import FAMILY, FLOOR, FamilySettings, choose_model, compare_family, driver_of
 
+    from ..config import DriverModel
+
     if args.model == "all":
         models = FAMILY
     elif args.model in FAMILY[:-1]:
@@ -142,7 +147,7 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
         raise ConfigError("--model", f"must be one of {', '.join(FAMILY[:-1])} or all, got {args.model!r}")
     settings = FamilySettings(models=models, folds=args.folds or 5, seed=args.seed, horizon=args.horizon,
                               stride=args.stride, v_min=args.v_min, leader_accel=args.leader_accel,
-                              progress=not args.no_progress)
+                              spread=args.spread, progress=not args.no_progress)
     ids = parse_pair_ids(args.pairs) if args.pairs is not None else None
     pairs = load_pairs(args.data, ids)
     result = compare_family(pairs, settings)
@@ -150,9 +155,11 @@ def _run_family(args: argparse.Namespace, out_dir: Path, plot_dir: Path | None) 
         (args.model, choose_model(result.cv)[1])
     # The shipped parameters branch on the predictive distribution itself (issue 11 item 3): at a calibrated
     # noise level the paper's fixed intervals would put almost all mass in one or two of them.
-    driver = driver_of(chosen, result.fits[chosen]["params"])
+    driver = driver_of(chosen, result.fits[chosen]["params"], DriverModel(spread=settings.spread))
     driver_json = {f: getattr(driver, f) for f in ("model", "v0", "beta", "s_c", "alpha", "lam", "tau_r", "sigma0",
                                                    "sigma_hv", "tau_hv", "intervals")}
+    if settings.spread != "sqrt_v":  # (the paper's spread stays implicit, as in the files made before)
+        driver_json["spread"] = settings.spread
     driver_json.update(branching="gauss_hermite", branches=3)
     from hil_sim.calib.calib_family import summary_rows
 
