@@ -712,9 +712,10 @@ def test_family_cli_writes_the_flat_spread_it_fitted(tmp_path: Path, capsys: pyt
                                               "a_follower": p.a_follower, "gap": p.gap} for p in pairs])
     out = tmp_path / "flat.json"
     rc = main(["calibrate", "--data", str(path), "--model", "ou_fvdm", "--spread", "flat", "--folds", "2",
-               "--out", str(out), "--no-progress", "--json"])
+               "--out", str(out), "--no-progress"])
     captured = capsys.readouterr()
     assert rc == 0, captured.err
+    assert "spread flat" in captured.out.splitlines()[0]
     stored = json.loads(out.read_text())
     assert stored["driver"]["spread"] == "flat" and stored["family"]["settings"]["spread"] == "flat"
     config = load_driver_params(out)

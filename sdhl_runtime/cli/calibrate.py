@@ -103,7 +103,8 @@ def _family_lines(out: dict[str, Any]) -> list[str]:
     models = list(cv)
     rows = {m: summary_rows(cv[m]) for m in models}
     lines = [f"leader models, {out['provenance']['folds']}-fold cross-validation over "
-             f"{len(out['provenance']['pairs'])} pairs ({out['family']['starts']['used']} starts)"]
+             f"{len(out['provenance']['pairs'])} pairs ({out['family']['starts']['used']} starts), spread "
+             f"{out['family']['settings'].get('spread', 'sqrt_v')}"]
     lines.append(f"  {'':18s}" + "".join(f"{m:>12s}" for m in models))
     for key in rows[models[0]]:
         lines.append(f"  {key:18s}" + "".join(f"{rows[m][key]:12.4g}" for m in models))
