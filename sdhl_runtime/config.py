@@ -417,6 +417,14 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
             **{k: data[k] for k in ("risk", "cvar_alpha") if k in data}}
     if risk:
         config = dataclasses.replace(config, weights=dataclasses.replace(config.weights, **risk))
+    if "tree" in data:  # the scenario tree's horizon and size (a missing key keeps the configuration's)
+        tree = data["tree"]
+        if not isinstance(tree, Mapping):
+            raise ConfigError("tree", "must be a JSON object with horizon and/or n_max")
+        unknown = sorted(set(tree) - {"horizon", "n_max"})
+        if unknown:
+            raise ConfigError(f"tree.{unknown[0]}", "unknown field; valid fields: horizon, n_max")
+        config = dataclasses.replace(config, tree=dataclasses.replace(config.tree, **dict(tree)))
     if "limits" in data:
         config = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=data["limits"]))
     if "adapt" in data:

@@ -184,6 +184,44 @@ def test_params_file_sets_model_branching_and_cvar_risk(tmp_path):
         assert out.returncode == 2 and field in out.stderr and len(out.stderr.strip().splitlines()) == 1
 
 
+def test_params_file_sets_the_trees_horizon_and_size_and_the_command_line_overrides_the_size(tmp_path):
+    """``"tree": {"horizon", "n_max"}`` in the params JSON: generate builds and solve plans with them (both
+    controllers: the baseline's chain is the horizon's); ``--nodes`` on the command line overrides the file's
+    n_max; a bad tree is a one-line exit 2."""
+    state = tmp_path / "s.json"
+    state.write_text(json.dumps(STATE))
+    build = str(tmp_path / "b")
+    for horizon, n_max in ((5, 20), (20, 40)):
+        params = tmp_path / f"h{horizon}.json"
+        params.write_text(json.dumps({"driver": {}, "tree": {"horizon": horizon, "n_max": n_max}}))
+        assert sdhl("generate", "--out", build, "--driver-params", str(params)).returncode == 0
+        for controller, nodes in (("sdhl", n_max), ("baseline", horizon + 1)):
+            # (a best-first tree stops short of its budget where every child left is below the probability floor)
+            out = sdhl("solve", "--state", str(state), "--controller", controller, "--build-dir", build,
+                       "--driver-params", str(params), "--json")
+            assert out.returncode == 0, out.stderr
+            got = json.loads(out.stdout)
+            assert got["status"] == "ok" and -5.0 <= got["u0"] <= 3.0
+            # N inputs; a paper-branching tree may stop a level short of N (docs/calibration.md, tree depth)
+            depth = max(got["tree"]["depth"])
+            assert got["params"]["horizon"] == horizon and len(got["U"]) == horizon and horizon - 1 <= depth
+            assert got["params"]["n_max"] == nodes and (depth == horizon or controller == "sdhl")
+            assert got["nodes"] == nodes if controller == "baseline" else horizon < got["nodes"] <= nodes
+    # the command line's size over the file's
+    assert sdhl("generate", "--nodes", "12", "--controller", "sdhl", "--out", build,
+                "--driver-params", str(params)).returncode == 0
+    out = sdhl("solve", "--state", str(state), "--nodes", "12", "--build-dir", build, "--driver-params", str(params),
+               "--json")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["params"]["n_max"] == 12 and json.loads(out.stdout)["params"]["horizon"] == 20
+    bad = tmp_path / "bad.json"
+    for tree, field in (({"horizon": 0}, "tree.horizon"), ({"horizon": 2.5}, "tree.horizon"),
+                        ({"n_max": 1}, "tree.n_max"), ({"depth": 3}, "tree.depth"), ([], "tree")):
+        bad.write_text(json.dumps({"driver": {}, "tree": tree}))
+        out = sdhl("solve", "--state", str(state), "--driver-params", str(bad), "--json")
+        assert out.returncode == 2 and field in out.stderr and len(out.stderr.strip().splitlines()) == 1, out.stderr
+
+
 def test_params_file_sets_cost_weights_and_refuses_unknown_ones(tmp_path):
     from sdhl_runtime.config import load_driver_params
     from sdhl_runtime.errors import ConfigError

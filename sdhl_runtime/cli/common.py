@@ -59,11 +59,11 @@ def warn_adapt(config: SdhlConfig, adapt: bool) -> None:
 
 def config_from_args(args: argparse.Namespace, controller: str | None = None) -> SdhlConfig:
     config = SdhlConfig(controller=controller or getattr(args, "controller", None) or "sdhl")
-    nodes = getattr(args, "nodes_single", None)
-    if nodes is not None:
-        config = config.with_nodes(nodes)
     if getattr(args, "driver_params", None) is not None:
         config = load_driver_params(args.driver_params, config)
+    nodes = getattr(args, "nodes_single", None)
+    if nodes is not None:  # the command line's tree size over the params file's
+        config = config.with_nodes(nodes)
     if getattr(args, "adapt", None) in ("on", "off"):
         config = config.with_adapt(parse_adapt(args.adapt))
     warn_adapt(config, config.adapt or getattr(args, "adapt", None) == "both")  # both: evaluate runs it on too

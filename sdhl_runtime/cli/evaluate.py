@@ -65,7 +65,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--splice-at", type=float, default=150.0, metavar="S",
                    help="human: seconds of the first driver in a spliced record (default 150)")
     p.add_argument("--nodes", dest="nodes_single", type=int, default=None,
-                   help="SDHL tree size n_max of every run (default 50; the params file has none)")
+                   help="SDHL tree size n_max of every run (default: the params file's tree.n_max, else 50)")
     add_build_dir(p)
     add_driver_params(p)
     add_adapt(p, both=True)

@@ -21,7 +21,8 @@ from .common import DEFAULT_BUILD_DIR, add_driver_params, add_json, config_from_
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("generate", help="generate the C solver with CasADi and compile it with gcc")
-    p.add_argument("--nodes", dest="nodes_single", type=int, default=50, help="scenario-tree size n_max (default 50)")
+    p.add_argument("--nodes", dest="nodes_single", type=int, default=None,
+                   help="scenario-tree size n_max (default: the params file's tree.n_max, else 50)")
     p.add_argument("--controller", choices=("sdhl", "baseline", "both"), default="both",
                    help="which solver to build (default: both)")
     p.add_argument("--out", "--build-dir", dest="out", type=Path, default=None,

@@ -19,7 +19,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--interface", choices=("socketcan", "virtual"), default="socketcan",
                    help="python-can interface (default socketcan)")
     p.add_argument("--controller", choices=("sdhl", "baseline"), default="sdhl")
-    p.add_argument("--nodes", dest="nodes_single", type=int, default=None, help="SDHL tree size (default 50)")
+    p.add_argument("--nodes", dest="nodes_single", type=int, default=None,
+                   help="SDHL tree size (default: the params file's tree.n_max, else 50)")
     p.add_argument("--rt-priority", type=int, default=None, metavar="N",
                    help="run under SCHED_FIFO at priority N (1..99) and lock memory; if not permitted, says so "
                         "and runs at normal priority")

@@ -29,7 +29,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--realtime", action="store_true", help="pace the loop in real time (default: lock-step)")
     p.add_argument("--budget-ms", type=float, default=10.0, help="compute budget per control step (default 10)")
     p.add_argument("--out", type=Path, default=Path("build") / "sil", help="output folder (default build/sil)")
-    p.add_argument("--nodes", dest="nodes_single", type=int, default=None, help="SDHL tree size (default 50)")
+    p.add_argument("--nodes", dest="nodes_single", type=int, default=None,
+                   help="SDHL tree size (default: the params file's tree.n_max, else 50)")
     p.add_argument("--no-generate", action="store_true", help="do not build a missing solver, fail instead")
     p.add_argument("--replay", type=int, default=None, metavar="PAIR_ID",
                    help="drive the background HV with a real leader's speed from --data")

@@ -16,7 +16,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("solve", help="one control step for one follower from a JSON state")
     p.add_argument("--state", required=True, help="JSON state file ('-' for standard input)")
     p.add_argument("--controller", choices=("sdhl", "baseline"), default="sdhl")
-    p.add_argument("--nodes", dest="nodes_single", type=int, default=None, help="tree size of the solver (default 50)")
+    p.add_argument("--nodes", dest="nodes_single", type=int, default=None,
+                   help="tree size of the solver (default: the params file's tree.n_max, else 50)")
     add_build_dir(p)
     add_driver_params(p)
     add_json(p)
