@@ -8,9 +8,9 @@
  *       fvdm     a(k+1)        = th0 u(s) + th1 v + th2 r,          th = [beta v0, -beta, lambda]
  *       paper    a(k+1)        = th0 u(s) + th1 v,                  th = [beta v0, -beta]
  *     with u(s) = (tanh(s/s_c - alpha) + tanh(alpha)) / 2, r the range rate, weights 1/(v dt) (the noise
- *     variance is sigma0^2 v dt; with the flat spread 1/(dt min(v / ramp, 1)^2)). Forgetting pulls towards the prior (a ridge of prior_samples samples); a sample
- *     without excitation (standstill, constant speed) is not used, and the information then fades to the prior
- *     with the slower time constant fade_s;
+ *     variance is sigma0^2 v dt; with the flat spread 1/(dt min(v / ramp, 1)^2)). Forgetting pulls towards the
+ *     prior (a ridge of prior_samples samples); a sample without excitation (standstill, constant speed) is not
+ *     used, and the information then fades to the prior with the slower time constant fade_s;
  *   - the noise: sigma0^2 is the forgetting mean of the squared 1 s-ahead errors of the leader's speed and radar
  *     gap against the tree's own prediction (INFO_PRED_* of the step), each divided by the variance the tree gave
  *     per unit sigma0 (with Gauss-Hermite branching the tree's spread is proportional to sigma0), also

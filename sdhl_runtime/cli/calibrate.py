@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Any, Callable
 
-from ..config import load_driver_params
+from ..config import SPREADS, load_driver_params
 from ..errors import ConfigError
 from .common import add_json, dumps, print_json, writable_dir
 
@@ -73,7 +73,7 @@ def add_parser(subparsers: Any) -> None:
     p.add_argument("--leader-accel", choices=("causal", "broadcast"), default="causal",
                    help="--model: the leader's acceleration at a prediction start: the causal 0.5 s slope of its "
                         "speed (default), or the file's acceleration column, as the leader broadcasts it")
-    p.add_argument("--spread", choices=("sqrt_v", "flat"), default="sqrt_v",
+    p.add_argument("--spread", choices=SPREADS, default="sqrt_v",
                    help="--model: the speed dependence of the leader's spread: sigma0 sqrt(v dt), the paper's "
                         "(default), or flat, sigma0 sqrt(dt) at any speed above 1 m/s (ramped to 0 at standstill)")
     p.add_argument("--no-progress", action="store_true", help="no progress bars on stderr")
