@@ -19,6 +19,7 @@ compare them with what is generated here. Adding a leader model: one entry in :d
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -86,8 +87,6 @@ LEADER_MEANS: dict[str, Callable[[dict[str, Any], dict[str, Any], Env], Any]] = 
 def leader_spread(p: dict[str, Any], x: dict[str, Any], env: Env) -> Any:
     """Standard deviation of the next acceleration: ``sigma0 sqrt(v dt)``, v clipped at 0; with the "flat"
     spread ``sigma0 sqrt(dt) min(v / SPREAD_RAMP_V, 1)`` (``sdhl_runtime.driver_model.spread_factor``)."""
-    import math
-
     import casadi as ca
 
     if env.spread == "sqrt_v":

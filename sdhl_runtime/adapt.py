@@ -14,7 +14,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from .config import finite_number, non_negative_number, positive_number
+from .config import finite_number, known_fields, non_negative_number, positive_number
 from .errors import ConfigError, SolverError
 
 # the options vector of <prefix>_adapt_init (AdaptOptions' fields, bounds as lo/hi pairs)
@@ -61,9 +61,7 @@ class AdaptOptions:
     def from_mapping(cls, data: Any, where: str = "adapt") -> "AdaptOptions":
         """The options of a params file's ``adapt`` object (its ``mode`` key aside); unknown keys are an error."""
         names = [f.name for f in dataclasses.fields(cls)]
-        unknown = sorted(set(data) - set(names) - {"mode"})
-        if unknown:
-            raise ConfigError(f"{where}.{unknown[0]}", f"unknown field; valid fields: mode, {', '.join(names)}")
+        known_fields(where, data, ["mode", *names])
         kwargs: dict[str, Any] = {}
         for name in names:
             if name not in data:

@@ -31,7 +31,7 @@ import math
 import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 from .errors import ConfigError
 
@@ -315,10 +315,9 @@ class SdhlConfig:
         """What the generated library depends on (the spec hash's payload): everything but ``adapt``."""
         out = dataclasses.asdict(self)
         del out["adapt"], out["adapt_options"]
-        if self.weights.depth_power == 1.0:  # the default leaves earlier spec hashes valid
-            del out["weights"]["depth_power"]
-        if self.driver.spread == "sqrt_v":  # the same for the paper's spread
-            del out["driver"]["spread"]
+        for (group, name), default in HASH_OMITS_DEFAULT.items():  # earlier spec hashes stay valid
+            if out[group][name] == default:
+                del out[group][name]
         return out
 
     def params_json(self) -> dict[str, Any]:
@@ -362,6 +361,11 @@ class SdhlConfig:
         }
 
 
+# Fields added after libraries were generated without them: at their default they are left out of the spec hash's
+# payload (SdhlConfig.to_dict), so those libraries keep their hash.
+HASH_OMITS_DEFAULT: dict[tuple[str, str], Any] = {("weights", "depth_power"): 1.0, ("driver", "spread"): "sqrt_v"}
+
+
 def spec_hash(config: SdhlConfig) -> str:
     """Hash of everything the generated code depends on (acados-style reuse check)."""
     payload = {"generator": GENERATOR_VERSION, "config": config.to_dict()}
@@ -372,13 +376,20 @@ def spec_hash(config: SdhlConfig) -> str:
 _DRIVER_FIELDS = tuple(f.name for f in dataclasses.fields(DriverModel))
 
 
+def known_fields(where: str, data: Any, valid: Sequence[str], what: str = "a JSON object") -> Mapping[str, Any]:
+    """``data`` as a mapping whose keys are all in ``valid``: else a ConfigError naming ``where`` (not an
+    object: "must be ``what``") or the first unknown key (``where.key``) and the valid ones."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(where, f"must be {what}")
+    unknown = sorted(set(data) - set(valid))
+    if unknown:
+        raise ConfigError(f"{where}.{unknown[0]}", f"unknown field; valid fields: {', '.join(valid)}")
+    return data
+
+
 def driver_from_mapping(data: Mapping[str, Any], base: DriverModel | None = None, where: str = "driver") -> DriverModel:
     """Build a driver model from a ``{"v0", "beta", ...}`` mapping; unknown keys are an error."""
-    if not isinstance(data, Mapping):
-        raise ConfigError(where, "must be a JSON object")
-    unknown = sorted(set(data) - set(_DRIVER_FIELDS))
-    if unknown:
-        raise ConfigError(f"{where}.{unknown[0]}", f"unknown field; valid fields: {', '.join(_DRIVER_FIELDS)}")
+    known_fields(where, data, _DRIVER_FIELDS)
     base = base or DriverModel()
     return dataclasses.replace(base, **dict(data))
 
@@ -406,24 +417,14 @@ def load_driver_params(path: str | Path, config: SdhlConfig | None = None) -> Sd
         raise ConfigError("--driver-params", f"{path} must hold a JSON object with a 'driver' object")
     config = dataclasses.replace(config, driver=driver_from_mapping(data["driver"], config.driver))
     # the risk term of the cost, when the file sets it (a missing key keeps the configuration's)
-    weights = data.get("weights", {})
-    if not isinstance(weights, Mapping):
-        raise ConfigError("weights", "must be a JSON object of cost weights")
-    unknown = sorted(set(weights) - {"Q", "R", "e", "M", "node_weight", "depth_power"})
-    if unknown:
-        raise ConfigError(f"weights.{unknown[0]}",
-                          "unknown field; valid fields: Q, R, e, M, node_weight, depth_power")
+    weights = known_fields("weights", data.get("weights", {}), ("Q", "R", "e", "M", "node_weight", "depth_power"),
+                           "a JSON object of cost weights")
     risk = {**{k: (tuple(v) if k == "Q" and isinstance(v, list) else v) for k, v in weights.items()},
             **{k: data[k] for k in ("risk", "cvar_alpha") if k in data}}
     if risk:
         config = dataclasses.replace(config, weights=dataclasses.replace(config.weights, **risk))
     if "tree" in data:  # the scenario tree's horizon and size (a missing key keeps the configuration's)
-        tree = data["tree"]
-        if not isinstance(tree, Mapping):
-            raise ConfigError("tree", "must be a JSON object with horizon and/or n_max")
-        unknown = sorted(set(tree) - {"horizon", "n_max"})
-        if unknown:
-            raise ConfigError(f"tree.{unknown[0]}", "unknown field; valid fields: horizon, n_max")
+        tree = known_fields("tree", data["tree"], ("horizon", "n_max"), "a JSON object with horizon and/or n_max")
         config = dataclasses.replace(config, tree=dataclasses.replace(config.tree, **dict(tree)))
     if "limits" in data:
         config = dataclasses.replace(config, vehicle=dataclasses.replace(config.vehicle, limits=data["limits"]))
